@@ -1,0 +1,137 @@
+"""Equivalent Theory of Compliance Law (eq. 13-16): gains for a new geometry from tuned references.
+
+Two laws (method.md section 3):
+
+- ``theorem`` (default, eq. 13): K_i * plant_gain_i = const_i, with the plant gain of `fpm.plant_gains`
+  (k R L s for forces, mu k R L s_z for z, k R L^3/12 s for moments).
+- ``paper`` (eq. 14 read literally, as in Table 1): K_i * k * R * L * s_i = const_i for every
+  component, moments included.
+
+K_gamma is never reconfigured: M_z depends on static tangential friction, which has no model.
+With several references, each one's prediction is reported and the gains are their geometric mean
+(the predictions are ratios, so the geometric mean treats a x2 and a x0.5 error alike).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from app.control.fpm import COMPONENTS, DIMENSIONS, plant_gains, shape_scales
+from app.control.geometry import Assembly
+
+Law = Literal["theorem", "paper"]
+LAWS: tuple[str, ...] = ("theorem", "paper")
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Compliance gains K: m/N for x, y, z; rad/(N m) for alpha, beta, gamma."""
+
+    x: float
+    y: float
+    z: float
+    alpha: float
+    beta: float
+    gamma: float
+
+    @classmethod
+    def from_dict(cls, d: dict[str, float]) -> "Gains":
+        missing = [k for k in DIMENSIONS if k not in d]
+        if missing:
+            raise ValueError(f"gains: missing {', '.join(missing)}")
+        unknown = sorted(set(d) - set(DIMENSIONS))
+        if unknown:
+            raise ValueError(f"gains: unknown field {', '.join(unknown)}")
+        for k in DIMENSIONS:
+            v = d[k]
+            if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+                raise ValueError(f"gains.{k}: must be a positive finite number, got {v!r}")
+        return cls(**{k: float(d[k]) for k in DIMENSIONS})
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: getattr(self, k) for k in DIMENSIONS}
+
+    def as_array(self) -> np.ndarray:
+        return np.array([getattr(self, k) for k in DIMENSIONS])
+
+    def scaled(self, factor: float) -> "Gains":
+        return Gains(**{k: v * factor for k, v in self.as_dict().items()})
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A source object and the gains tuned for it."""
+
+    assembly: Assembly
+    gains: Gains
+
+
+def law_gain(assembly: Assembly, law: Law) -> dict[str, float]:
+    """The quantity that K_i multiplies to give the law's constant."""
+    if law == "theorem":
+        return plant_gains(assembly)
+    if law == "paper":
+        s = shape_scales(assembly.section).as_dict()
+        base = assembly.k * assembly.section.R_hat_mm * 1e-3 * assembly.depth_m
+        return {c: base * s[c] for c in COMPONENTS}
+    raise ValueError(f"law: must be one of {', '.join(LAWS)}, got {law!r}")
+
+
+@dataclass
+class EtclResult:
+    law: str
+    gains: Gains
+    per_reference: list[dict] = field(default_factory=list)
+    #: per component, (max - min) / mean of the references' predictions (0 with one reference)
+    spread: dict[str, float] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {
+            "law": self.law,
+            "gains": self.gains.as_dict(),
+            "per_reference": self.per_reference,
+            "spread": self.spread,
+        }
+
+
+def reconfigure(target: Assembly, references: list[Reference], law: Law = "theorem") -> EtclResult:
+    """Predict the target's critically stable gains from one or more tuned references."""
+    if not references:
+        raise ValueError("references: at least one reference (object with tuned gains) is needed")
+    g_target = law_gain(target, law)
+    predictions = []
+    per_reference = []
+    for ref in references:
+        g_ref = law_gain(ref.assembly, law)
+        k_ref = ref.gains.as_dict()
+        pred = {c: k_ref[c] * g_ref[c] / g_target[c] for c in COMPONENTS}
+        pred["gamma"] = k_ref["gamma"]
+        predictions.append(pred)
+        per_reference.append(
+            {
+                "reference": ref.assembly.name,
+                "constant": {c: k_ref[c] * g_ref[c] for c in COMPONENTS},
+                "gains": pred,
+            }
+        )
+    stacked = {d: np.array([p[d] for p in predictions]) for d in DIMENSIONS}
+    gains = Gains(**{d: float(np.exp(np.mean(np.log(v)))) for d, v in stacked.items()})
+    spread = {d: float((v.max() - v.min()) / v.mean()) for d, v in stacked.items()}
+    return EtclResult(law=law, gains=gains, per_reference=per_reference, spread=spread)
+
+
+def features(assembly: Assembly) -> dict:
+    """The geometric features every client sees (CLI `--json`, API object responses)."""
+    sec = assembly.section
+    return {
+        "name": assembly.name,
+        "R_hat_mm": sec.R_hat_mm,
+        "area_mm2": sec.area_mm2,
+        "centroid_mm": list(sec.centroid_mm),
+        "depth_mm": assembly.spec.depth_mm,
+        "shape_scale": shape_scales(sec).as_dict(),
+        "plant_gain": plant_gains(assembly),
+    }

@@ -1,0 +1,86 @@
+"""The paper's objects (Table 1) as presets: `load_group`, `preset`, `tuned_reference`."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+from typing import Any
+
+from app.control.etcl import Gains, Reference
+from app.control.geometry import Assembly, parse_assembly_object
+
+GROUPS = ("A", "B")
+
+
+@dataclass(frozen=True)
+class Preset:
+    group: str
+    label: int
+    assembly: Assembly
+    shape_status: str  # "known" or "guess"
+    why: str
+    table1: dict[str, Any]
+    tuned_gains: Gains | None  # Table 1's tuned gains (cuboids only)
+
+    @property
+    def name(self) -> str:
+        return self.assembly.name
+
+
+@lru_cache(maxsize=1)
+def _raw() -> dict[str, Any]:
+    return json.loads(resources.files("app.presets").joinpath("paper_objects.json").read_text())
+
+
+def load_group(group: str) -> list[Preset]:
+    if group not in GROUPS:
+        raise ValueError(f"group: must be one of {', '.join(GROUPS)}, got {group!r}")
+    out = []
+    for entry in _raw()["groups"][group]["objects"]:
+        out.append(
+            Preset(
+                group=group,
+                label=entry["label"],
+                assembly=parse_assembly_object(entry["object"]),
+                shape_status=entry["shape"],
+                why=entry["why"],
+                table1=entry["table1"],
+                tuned_gains=Gains.from_dict(entry["gains"]) if "gains" in entry else None,
+            )
+        )
+    return out
+
+
+def all_presets() -> list[Preset]:
+    return [p for g in GROUPS for p in load_group(g)]
+
+
+def preset(group: str, label: int) -> Preset:
+    for p in load_group(group):
+        if p.label == label:
+            return p
+    raise KeyError(f"label: group {group} has no object {label}")
+
+
+def by_name(name: str) -> Preset:
+    for p in all_presets():
+        if p.name == name:
+            return p
+    raise KeyError(f"no preset object named {name!r}")
+
+
+def tuned_label(group: str) -> int:
+    return _raw()["groups"][group]["tuned_label"]
+
+
+def target_label(group: str) -> int:
+    return _raw()["groups"][group]["target_label"]
+
+
+def tuned_reference(group: str) -> Reference:
+    """The group's cuboid with Table 1's manually tuned gains."""
+    p = preset(group, tuned_label(group))
+    assert p.tuned_gains is not None
+    return Reference(assembly=p.assembly, gains=p.tuned_gains)
