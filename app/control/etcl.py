@@ -118,7 +118,7 @@ def reconfigure(target: Assembly, references: list[Reference], law: Law = "theor
             }
         )
     stacked = {d: np.array([p[d] for p in predictions]) for d in DIMENSIONS}
-    gains = Gains(**{d: float(np.exp(np.mean(np.log(v)))) for d, v in stacked.items()})
+    gains = Gains(**{d: float(v[0] if len(v) == 1 else np.exp(np.mean(np.log(v)))) for d, v in stacked.items()})
     spread = {d: float((v.max() - v.min()) / v.mean()) for d, v in stacked.items()}
     return EtclResult(law=law, gains=gains, per_reference=per_reference, spread=spread)
 

@@ -195,7 +195,7 @@ def _section_polygon(section: _Section, path: str, errors: list[FieldError]) -> 
             errors.append(FieldError(f"{path}.vertices_mm", "a polygon needs at least 3 distinct vertices"))
             return None
         poly = Polygon(pts)
-        if poly.area <= 1e-9:
+        if poly.area <= 1e-9 and shapely.Polygon(pts).convex_hull.area <= 1e-9:
             errors.append(FieldError(f"{path}.vertices_mm", "the polygon has zero area"))
             return None
         if not poly.is_valid:

@@ -1,0 +1,35 @@
+"""Helpers shared by the command modules: error exits, JSON output, reading JSON arguments."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, NoReturn
+
+import typer
+from rich.console import Console
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+def fail(message: str, code: int = 2) -> NoReturn:
+    """Print a readable error (no traceback) and exit non-zero."""
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code)
+
+
+def print_json(data: Any) -> None:
+    typer.echo(json.dumps(data, indent=2, sort_keys=False))
+
+
+def read_json_arg(value: str, what: str) -> Any:
+    """A JSON argument given inline or as a path to a file."""
+    text = value
+    p = Path(value)
+    if not value.lstrip().startswith(("{", "[")) and p.exists():
+        text = p.read_text()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        fail(f"{what}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})")

@@ -1,0 +1,38 @@
+"""Seeding in one place: every random stream of a training run derives from its seed here."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The env reset seed of episode `episode` of a run seeded `seed`.
+
+    Each episode is reset with its own seed, so a resumed run needs no environment RNG state and
+    episode k starts from the same initial error whatever happened before it.
+    """
+    return (int(seed) * 1_000_003 + int(episode)) % (2**31 - 1)
+
+
+def evaluation_seed(start: int) -> int:
+    """Reset seed of evaluation start `start` (disjoint from the training seeds in practice)."""
+    return 2_000_000_000 - int(start)
+
+
+def make_generators(seed: int) -> tuple[np.random.Generator, torch.Generator]:
+    """The exploration noise generator and the torch generator (network init, minibatch sampling)."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xD06]))
+    tgen = torch.Generator().manual_seed(int(seed))
+    return rng, tgen
+
+
+def pick_device(device: str) -> torch.device:
+    """`cpu` (default), `cuda` (fails clearly when absent) or `auto` (CUDA when present)."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("device: cuda was asked for but no CUDA device is present")
+    if device not in ("cpu",) and not device.startswith("cuda"):
+        raise ValueError(f"device: must be cpu, cuda[:N] or auto, got {device!r}")
+    return torch.device(device)
