@@ -1,9 +1,202 @@
-"""Commands of this group (filled in by its step)."""
+"""`refit train`, `refit transfer`, `refit seed build|load`, `refit experiment fig6|fig7|fig8|fig9`."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
+
+from app.cli._common import console, fail, print_json, read_json_arg
+
+seed_app = typer.Typer(help="The shipped seed registry of source agents (models_store/seed).", no_args_is_help=True)
+
+
+def _progress(total_label: str):
+    """A rich progress bar and an on_episode callback that advances it."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    progress = Progress(TextColumn(total_label), BarColumn(), TextColumn("{task.completed}/{task.total} ep"),
+                        TextColumn("return {task.fields[ret]:.2f}"), TimeElapsedColumn(), TimeRemainingColumn())
+    task = progress.add_task(total_label, total=None, ret=0.0)
+
+    def on_episode(episode: int, n: int, ret: float, info: dict) -> None:
+        progress.update(task, completed=episode, total=n, ret=ret)
+
+    return progress, on_episode
+
+
+def _ddpg_config(episodes: int, warmup: Optional[int], seed: int, device: str):
+    from app.learning.ddpg import DDPGConfig
+
+    cfg = DDPGConfig(episodes=episodes, seed=seed, device=device)
+    if warmup is not None:
+        cfg.warmup_episodes = warmup
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        fail(str(exc))
+    return cfg
+
+
+def _load_object(path: str):
+    from app.control.geometry import GeometryError, load_assembly_object
+
+    data = read_json_arg(path, "OBJECT")
+    try:
+        return load_assembly_object(data)
+    except GeometryError as exc:
+        fail("; ".join(f"{e['field']}: {e['reason']}" for e in exc.as_dicts()))
+
+
+def _gains_arg(value: Optional[str], assembly):
+    """None = the env's ETCL default; 'tuned' = the step-2 tuner; else a JSON gains object."""
+    from app.control.etcl import Gains
+
+    if value is None or value == "etcl":
+        return None
+    if value == "tuned":
+        from app.learning.envs import tuned_gains
+
+        return tuned_gains(assembly)
+    try:
+        return Gains.from_dict(read_json_arg(value, "--gains"))
+    except ValueError as exc:
+        fail(str(exc))
+
+
+def train_cmd(
+    object_json: str = typer.Argument(..., metavar="OBJECT.json", help="Assembly object (path or inline JSON)."),
+    out: Path = typer.Option(..., "--out", help="Agent directory to write (rerun to resume)."),
+    episodes: int = typer.Option(120, help="Episodes, warm-up included."),
+    warmup: Optional[int] = typer.Option(None, help="Warm-up episodes (default: DDPGConfig's)."),
+    seed: int = typer.Option(0, help="Seed of the run."),
+    gains: str = typer.Option("tuned", help="'tuned' (step-2 tuner), 'etcl' (env default) or a gains JSON."),
+    eval_starts: int = typer.Option(100, help="Seeded starts of the final evaluation."),
+    device: str = typer.Option("cpu", help="cpu, cuda or auto."),
+) -> None:
+    """Train a source agent with DDPG and write actor, critic and agent.json."""
+    from app.learning.runs import train_source
+
+    assembly = _load_object(object_json)
+    cfg = _ddpg_config(episodes, warmup, seed, device)
+    g = _gains_arg(gains, assembly)
+    progress, on_episode = _progress(f"train {assembly.name}")
+    try:
+        with progress:
+            rec = train_source(assembly, out, cfg, g, on_episode=on_episode, eval_starts=eval_starts)
+    except ValueError as exc:
+        fail(str(exc))
+    print_json({"out": str(out), "evaluation": rec["evaluation"], "final_returns": rec["episode_returns"][-10:]})
+
+
+def transfer_cmd(
+    object_json: str = typer.Argument(..., metavar="TARGET.json", help="Target assembly object."),
+    source: list[Path] = typer.Option([], "--source", help="Source agent directory (repeatable)."),
+    method: str = typer.Option("wdpd", help="wdpd, equal, most, least or direct."),
+    out: Path = typer.Option(..., "--out", help="Agent directory to write (rerun to resume)."),
+    episodes: int = typer.Option(120, help="Episodes, warm-up included."),
+    warmup: Optional[int] = typer.Option(None, help="Warm-up episodes."),
+    seed: int = typer.Option(0, help="Seed of the run."),
+    gains: str = typer.Option("etcl", help="'etcl' (env default), 'tuned' or a gains JSON."),
+    samples: int = typer.Option(6, help="Algorithm 1's sampled start states."),
+    weight_norm: str = typer.Option("per_dimension", help="per_dimension or per_source (eq. 20 as printed)."),
+    graph_norm: str = typer.Option("row", help="row or column (eq. 19 as printed)."),
+    eval_starts: int = typer.Option(100, help="Seeded starts of the final evaluation."),
+    device: str = typer.Option("cpu", help="cpu, cuda or auto."),
+) -> None:
+    """Transfer source agents to a target object (WDPD or a baseline)."""
+    from app.learning.runs import transfer_to
+    from app.learning.similarity import SimilarityConfig
+    from app.learning.wdpd import METHODS, TransferConfig
+
+    if method not in METHODS:
+        fail(f"--method: must be one of {', '.join(METHODS)}, got {method!r}")
+    if method != "direct" and not source:
+        fail(f"--source: method {method} needs at least one source agent directory")
+    assembly = _load_object(object_json)
+    cfg = _ddpg_config(episodes, warmup, seed, device)
+    tcfg = TransferConfig(method=method, similarity=SimilarityConfig(samples=samples, weight_norm=weight_norm,
+                                                                     graph_norm=graph_norm))
+    try:
+        tcfg.validate()
+    except ValueError as exc:
+        fail(str(exc))
+    g = _gains_arg(gains, assembly)
+    progress, on_episode = _progress(f"{method} -> {assembly.name}")
+    try:
+        with progress:
+            rec = transfer_to(assembly, source, out, cfg, tcfg, g, on_episode=on_episode, eval_starts=eval_starts)
+    except ValueError as exc:
+        fail(str(exc))
+    print_json({"out": str(out), "method": method, "weights": rec["weights"], "evaluation": rec["evaluation"]})
+
+
+@seed_app.command("build")
+def seed_build(
+    out: Path = typer.Option(None, help="Registry directory (default models_store/seed)."),
+    episodes: int = typer.Option(120, help="Episodes per source agent."),
+    eval_starts: int = typer.Option(100, help="Seeded starts of each evaluation."),
+    workers: int = typer.Option(2, help="Parallel training processes."),
+    groups: str = typer.Option("A,B", help="Comma-separated preset groups."),
+) -> None:
+    """Train a source agent for every preset (ETCL gains) and write the manifest."""
+    from app.learning.ddpg import DDPGConfig
+    from app.learning.seed_registry import DEFAULT_ROOT, build_seed
+
+    cfg = DDPGConfig(episodes=episodes)
+    with console.status("training seed agents") as status:
+        manifest = build_seed(out or DEFAULT_ROOT, cfg, tuple(g.strip() for g in groups.split(",")), eval_starts,
+                              workers, on_done=lambda k, n, d: status.update(f"{k}/{n} agents done"))
+    print_json({"agents": len(manifest["agents"]), "wall_s": manifest["build"]["wall_s"]})
+
+
+@seed_app.command("load")
+def seed_load(root: Path = typer.Option(None, help="Registry directory (default models_store/seed).")) -> None:
+    """Verify the seed registry's manifest and hashes (the service step stores the agents)."""
+    from app.learning.seed_registry import DEFAULT_ROOT, load_seed
+
+    try:
+        manifest = load_seed(root or DEFAULT_ROOT)
+    except ValueError as exc:
+        fail(str(exc))
+    print_json([{k: e[k] for k in ("group", "label", "name", "dir", "metrics")} for e in manifest["agents"]])
+
+
+def _experiment(name: str):
+    def command(
+        group: str = typer.Option("A", help="Preset group A or B."),
+        seeds: int = typer.Option(3, help="Seeds per method."),
+        episodes: int = typer.Option(120, help="Episodes per run."),
+        eval_starts: int = typer.Option(100, help="Seeded starts of each evaluation."),
+        workers: int = typer.Option(2, help="Parallel processes."),
+    ) -> None:
+        from app.learning.ddpg import DDPGConfig
+        from app.learning.experiments import EXPERIMENTS, ExperimentConfig
+
+        if group not in ("A", "B"):
+            fail(f"--group: must be A or B, got {group!r}")
+        cfg = ExperimentConfig(group=group, seeds=seeds, ddpg=DDPGConfig(episodes=episodes),
+                               eval_starts=eval_starts, workers=workers)
+        try:
+            data = EXPERIMENTS[name](cfg)
+        except ValueError as exc:
+            fail(str(exc))
+        print_json({k: data[k] for k in ("headline", "summary") if k in data} or {"written": cfg.results_dir})
+
+    command.__doc__ = f"Reproduce the paper's {name} (JSON + PNG under docs/results/)."
+    return command
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the `refit` app."""
+    app.command("train")(train_cmd)
+    app.command("transfer")(transfer_cmd)
+    app.add_typer(seed_app, name="seed")
+    try:
+        from app.cli.sim_cmds import experiment_app  # step 2's group
+    except ImportError:
+        experiment_app = typer.Typer(help="The paper's experiments.", no_args_is_help=True)
+        app.add_typer(experiment_app, name="experiment")
+    for name in ("fig6", "fig7", "fig8", "fig9"):
+        experiment_app.command(name)(_experiment(name))

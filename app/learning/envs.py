@@ -1,0 +1,31 @@
+"""Environment factories: the MuJoCo peg-in-hole env of app.sim for a given object and gains."""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import gymnasium as gym
+
+from app.control.etcl import Gains
+
+ENV_ID = "refit/PegInHole-v0"
+
+
+def peg_in_hole(assembly_object: Any, gains: Gains | dict | None = None, config: Any = None) -> Callable[[], gym.Env]:
+    """A factory for `refit/PegInHole-v0` (imports app.sim lazily, which registers it)."""
+    import app.sim  # noqa: F401  (registers the env id)
+
+    def make() -> gym.Env:
+        kwargs: dict[str, Any] = {"assembly_object": assembly_object, "gains": gains}
+        if config is not None:
+            kwargs["config"] = config
+        return gym.make(ENV_ID, **kwargs)
+
+    return make
+
+
+def tuned_gains(assembly) -> Gains:
+    """Source gains from the step-2 critical-gain tuner."""
+    from app.sim.tuner import tune_critical_gains
+
+    return tune_critical_gains(assembly)

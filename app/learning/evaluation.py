@@ -1,0 +1,86 @@
+"""Seeded evaluation of a policy: success rate and forces over N starts, and episodes to threshold."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+
+from app.learning.seeding import evaluation_seed
+
+Policy = Callable[[np.ndarray], np.ndarray]
+
+
+def evaluate_policy(env_fn: Callable[[], gym.Env], policy: Policy | None, starts: int = 100,
+                    on_start: Callable[[int, int], None] | None = None) -> dict:
+    """Run `starts` seeded episodes (start k resets with `evaluation_seed(k)`) without exploration noise.
+
+    `policy=None` is the constant-gain controller (a = 0). Returns success_rate, mean_return,
+    mean_force_n / mean_moment_nm (mean over all steps of ||F_xyz|| / ||M_xyz|| of the contact
+    wrench), peak_force_n (mean over episodes of the episode peak) and mean_steps.
+    """
+    env = env_fn()
+    act_dim = int(np.prod(env.action_space.shape))
+    succ, rets, steps, peaks = [], [], [], []
+    forces, moments = [], []
+    for k in range(starts):
+        obs, _ = env.reset(seed=evaluation_seed(k))
+        done, ret, n, peak, info = False, 0.0, 0, 0.0, {}
+        while not done:
+            action = np.zeros(act_dim, np.float32) if policy is None else np.asarray(policy(obs), np.float32)
+            obs, r, term, trunc, info = env.step(action)
+            w = np.asarray(info.get("contact_wrench", np.zeros(6)), float)
+            f = float(np.linalg.norm(w[:3]))
+            forces.append(f)
+            moments.append(float(np.linalg.norm(w[3:])))
+            peak = max(peak, f)
+            ret += float(r)
+            n += 1
+            done = term or trunc
+        succ.append(bool(info.get("success", False)))
+        rets.append(ret)
+        steps.append(n)
+        peaks.append(peak)
+        if on_start is not None:
+            on_start(k + 1, starts)
+    env.close()
+    return {
+        "starts": starts,
+        "success_rate": float(np.mean(succ)),
+        "mean_return": float(np.mean(rets)),
+        "mean_force_n": float(np.mean(forces)),
+        "mean_moment_nm": float(np.mean(moments)),
+        "peak_force_n": float(np.mean(peaks)),
+        "mean_steps": float(np.mean(steps)),
+    }
+
+
+def moving_average(returns: list[float], window: int = 10) -> np.ndarray:
+    """Trailing mean over up to `window` episodes (shorter at the start)."""
+    r = np.asarray(returns, float)
+    c = np.cumsum(np.insert(r, 0, 0.0))
+    idx = np.arange(1, len(r) + 1)
+    lo = np.maximum(0, idx - window)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def threshold_of(final_return: float, fraction: float = 0.9) -> float:
+    """"`fraction` of the final return", read for returns of either sign as final - (1 - fraction) |final|.
+
+    Rewards here are negative (eq. 11), where 0.9 x final would be above the final itself; this
+    reading gives 0.9 x final for positive returns and the same 10 % margin below for negative ones.
+    """
+    return final_return - (1.0 - fraction) * abs(final_return)
+
+
+def episodes_to_threshold(returns: list[float], threshold: float, window: int = 10) -> int | None:
+    """First episode (1-based) at which the moving average return reaches `threshold`; None if never."""
+    ma = moving_average(returns, window)
+    hits = np.nonzero(ma >= threshold)[0]
+    return int(hits[0]) + 1 if len(hits) else None
+
+
+def final_return(returns: list[float], window: int = 10) -> float:
+    """Mean return of the last `window` episodes."""
+    return float(np.mean(returns[-window:]))

@@ -1,0 +1,364 @@
+"""The paper's experiments (Fig. 6-9) as functions: runs in parallel processes, JSON + PNG + a Markdown summary.
+
+- fig6: transfer to the group's target from its cuboid only (WDPD with one source), the target's
+  gains set by ETCL, x0.5 and x2.
+- fig7: the dimensional similarity weights of the four sources for the target (both normalisations).
+- fig8: the five methods (wdpd, equal, most, least, direct), K seeds each; mean and spread; episodes
+  to threshold and the ratio direct / WDPD; final evaluation over 100 seeded starts.
+- fig9: testing: constant small gains (ETCL x0.5), constant large gains (ETCL x2), and the direct,
+  WDPD and equal agents of fig8's first seed: one episode's force/moment and gain curves each, and
+  evaluation over the seeded starts.
+Source agents come from the seed registry (labels 1-4, or the cuboid for fig6).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from app.learning.ddpg import DDPGConfig
+from app.learning.evaluation import episodes_to_threshold, final_return, moving_average, threshold_of
+from app.learning.similarity import SimilarityConfig, SimilarityResult
+from app.learning.wdpd import METHODS, TransferConfig
+
+RESULTS_DIR = Path(__file__).resolve().parents[2] / "docs" / "results"
+RUNS_DIR = Path(__file__).resolve().parents[2] / "data" / "experiments"
+
+
+@dataclass
+class ExperimentConfig:
+    """Arguments shared by the experiments."""
+
+    group: str = "A"
+    """Preset group, A or B."""
+    seeds: int = 3
+    """Independent seeds per method (fig8 needs at least 3 for a spread)."""
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)
+    """Training budget and hyper-parameters of every run."""
+    similarity: SimilarityConfig = field(default_factory=SimilarityConfig)
+    """Algorithm 1's arguments."""
+    eval_starts: int = 100
+    """Seeded starts of each final evaluation."""
+    workers: int = 2
+    """Parallel processes (one run each)."""
+    seed_root: str = ""
+    """Seed registry directory ('' = models_store/seed)."""
+    results_dir: str = str(RESULTS_DIR)
+    """Where JSON, PNG and the Markdown summary go."""
+    runs_dir: str = str(RUNS_DIR)
+    """Where the trained agents of the experiment go."""
+
+
+def _gains_dict(group: str, label: int, factor: float) -> dict | None:
+    """The target's ETCL gains (as the env uses them) scaled by `factor`; None = the env's default (ETCL)."""
+    if factor == 1.0:
+        return None
+    from app.learning.envs import peg_in_hole
+    from app.presets import preset
+
+    env = peg_in_hole(preset(group, label).assembly.spec.model_dump(mode="json"), None)()
+    gains = env.unwrapped.gains
+    env.close()
+    return gains.scaled(factor).as_dict()
+
+
+def _transfer_job(job: dict) -> dict:
+    import torch
+
+    from app.control.etcl import Gains
+    from app.learning.runs import transfer_to
+    from app.presets import preset
+
+    torch.set_num_threads(1)
+    p = preset(job["group"], job["label"])
+    cfg = DDPGConfig.from_dict(job["ddpg"])
+    tcfg = TransferConfig(method=job["method"], similarity=SimilarityConfig(**job["similarity_cfg"]))
+    sim = SimilarityResult.from_dict(job["similarity"]) if job.get("similarity") else None
+    gains = Gains.from_dict(job["gains"]) if job.get("gains") else None
+    t0 = time.perf_counter()
+    rec = transfer_to(p.assembly, job["sources"], job["out"], cfg, tcfg, gains, eval_starts=job["eval_starts"],
+                      similarity=sim)
+    return {**{k: job[k] for k in ("tag", "method", "seed", "out")}, "returns": rec["episode_returns"],
+            "evaluation": rec["evaluation"], "wall_s": time.perf_counter() - t0,
+            "similarity_s": rec.get("similarity_s", 0.0), "timing": rec["timing"]}
+
+
+def _similarity_job(job: dict) -> dict:
+    import torch
+
+    from app.learning.agent import load_agent
+    from app.learning.ddpg import init_networks
+    from app.learning.agent import Agent
+    from app.learning.envs import peg_in_hole
+    from app.learning.similarity import evaluate_similarity
+    from app.presets import preset
+
+    torch.set_num_threads(1)
+    p = preset(job["group"], job["label"])
+    env_fn = peg_in_hole(p.assembly.spec.model_dump(mode="json"), None)
+    cfg = DDPGConfig.from_dict(job["ddpg"])
+    actor, critic = init_networks(cfg.network(), cfg.seed)
+    sources = []
+    for d in job["sources"]:
+        a = load_agent(d)
+        sources.append((a.record["object"]["name"], a.act))
+    scfg = SimilarityConfig(**{**job["similarity_cfg"], "seed": cfg.seed})
+    return evaluate_similarity(env_fn, sources, Agent(actor, critic).act, scfg).as_dict()
+
+
+def _pool_map(fn: Callable, jobs: list[dict], workers: int, label: str) -> list:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    out: list = [None] * len(jobs)
+    with Progress(TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), TimeRemainingColumn()) as progress:
+        task = progress.add_task(label, total=len(jobs))
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(fn, j): k for k, j in enumerate(jobs)}
+            from concurrent.futures import as_completed
+
+            for fut in as_completed(futures):
+                out[futures[fut]] = fut.result()
+                progress.advance(task)
+    return out
+
+
+def _sources(cfg: ExperimentConfig, labels: list[int]) -> list[str]:
+    from app.learning.seed_registry import DEFAULT_ROOT, seed_agent_dir
+
+    root = cfg.seed_root or DEFAULT_ROOT
+    return [str(seed_agent_dir(cfg.group, lab, root)) for lab in labels]
+
+
+def _labels(group: str) -> tuple[int, int, list[int]]:
+    from app.presets import load_group, target_label, tuned_label
+
+    target = target_label(group)
+    return target, tuned_label(group), [p.label for p in load_group(group) if p.label != target]
+
+
+def _job(cfg: ExperimentConfig, tag: str, method: str, seed: int, sources: list[str], gains=None, similarity=None) -> dict:
+    target, _, _ = _labels(cfg.group)
+    return {
+        "tag": tag, "method": method, "seed": seed, "group": cfg.group, "label": target, "sources": sources,
+        "ddpg": {**cfg.ddpg.as_dict(), "seed": seed}, "similarity_cfg": asdict(cfg.similarity),
+        "similarity": similarity, "gains": gains, "eval_starts": cfg.eval_starts,
+        "out": str(Path(cfg.runs_dir) / cfg.group / tag / f"seed{seed}"),
+    }
+
+
+def _curve_stats(runs: list[dict]) -> dict:
+    curves = np.array([moving_average(r["returns"]) for r in runs])
+    return {"mean": curves.mean(0).tolist(), "std": curves.std(0).tolist()}
+
+
+def _plot_curves(path: Path, curves: dict[str, dict], title: str, warmup: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, c in curves.items():
+        m, s = np.array(c["mean"]), np.array(c["std"])
+        x = np.arange(1, len(m) + 1)
+        ax.plot(x, m, label=name)
+        ax.fill_between(x, m - s, m + s, alpha=0.15)
+    ax.axvline(warmup, color="grey", ls=":", lw=1)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("return (moving average of 10)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _write(cfg: ExperimentConfig, name: str, data: dict) -> Path:
+    d = Path(cfg.results_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    p = d / f"{name}_{cfg.group}.json"
+    p.write_text(json.dumps(data, indent=2))
+    return p
+
+
+def fig6(cfg: ExperimentConfig) -> dict:
+    target, cuboid, _ = _labels(cfg.group)
+    src = _sources(cfg, [cuboid])
+    settings = {"etcl": 1.0, "x0.5": 0.5, "x2": 2.0}
+    gains = {k: _gains_dict(cfg.group, target, f) for k, f in settings.items()}
+    jobs = [_job(cfg, f"fig6_{k}", "wdpd", s, src, gains=gains[k]) for k in settings for s in range(cfg.seeds)]
+    runs = _pool_map(_transfer_job, jobs, cfg.workers, f"fig6 {cfg.group}")
+    curves, summary = {}, {}
+    for k in settings:
+        rs = [r for r in runs if r["tag"] == f"fig6_{k}"]
+        curves[k] = _curve_stats(rs)
+        finals = [final_return(r["returns"]) for r in rs]
+        summary[k] = {"final_return_mean": float(np.mean(finals)), "final_return_std": float(np.std(finals)),
+                      "success_rate": [r["evaluation"]["success_rate"] for r in rs],
+                      "mean_force_n": [r["evaluation"]["mean_force_n"] for r in rs]}
+    data = {"group": cfg.group, "target": target, "source": cuboid, "gains": gains, "curves": curves,
+            "summary": summary, "runs": runs, "settings": {"ddpg": cfg.ddpg.as_dict(), "seeds": cfg.seeds}}
+    _write(cfg, "fig6", data)
+    _plot_curves(Path(cfg.results_dir) / f"fig6_{cfg.group}.png", curves,
+                 f"Fig. 6 ({cfg.group}): transfer from the cuboid, target gains ETCL / x0.5 / x2",
+                 cfg.ddpg.warmup_episodes)
+    return data
+
+
+def _similarities(cfg: ExperimentConfig, sources: list[str]) -> list[dict]:
+    target, _, _ = _labels(cfg.group)
+    jobs = [_job(cfg, "similarity", "wdpd", s, sources) for s in range(cfg.seeds)]
+    return _pool_map(_similarity_job, jobs, cfg.workers, f"similarity {cfg.group}")
+
+
+def _plot_heatmap(path: Path, sim: SimilarityResult, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    w = sim.weight_matrix()
+    fig, ax = plt.subplots(figsize=(6, 0.6 * len(sim.sources) + 1.6))
+    im = ax.imshow(w, cmap="viridis", vmin=0, vmax=max(1e-9, w.max()))
+    ax.set_xticks(range(len(sim.dimensions)), sim.dimensions)
+    ax.set_yticks(range(len(sim.sources)), sim.sources)
+    for i in range(w.shape[0]):
+        for j in range(w.shape[1]):
+            ax.text(j, i, f"{w[i, j]:.2f}", ha="center", va="center", color="w", fontsize=8)
+    fig.colorbar(im, ax=ax)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fig7(cfg: ExperimentConfig) -> dict:
+    target, _, labels = _labels(cfg.group)
+    sims = _similarities(cfg, _sources(cfg, labels))
+    first = SimilarityResult.from_dict(sims[0])
+    data = {"group": cfg.group, "target": target, "sources": labels, "per_seed": sims,
+            "mean_weights": np.mean([s["weights"] for s in sims], axis=0).tolist(),
+            "per_source_weights": first.reweighted("per_source").weights}
+    _write(cfg, "fig7", data)
+    _plot_heatmap(Path(cfg.results_dir) / f"fig7_{cfg.group}.png", first,
+                  f"Fig. 7 ({cfg.group}): WDPD weights W_i^j (seed 0, per dimension)")
+    return data
+
+
+def fig8(cfg: ExperimentConfig) -> dict:
+    target, _, labels = _labels(cfg.group)
+    sources = _sources(cfg, labels)
+    sims = _similarities(cfg, sources)
+    jobs = [_job(cfg, f"fig8_{m}", m, s, sources, similarity=sims[s] if m in ("wdpd", "most", "least") else None)
+            for m in METHODS for s in range(cfg.seeds)]
+    runs = _pool_map(_transfer_job, jobs, cfg.workers, f"fig8 {cfg.group}")
+    by_method = {m: [r for r in runs if r["method"] == m] for m in METHODS}
+    curves = {m: _curve_stats(rs) for m, rs in by_method.items()}
+    direct_final = float(np.mean([final_return(r["returns"]) for r in by_method["direct"]]))
+    thr = threshold_of(direct_final)
+    summary = {}
+    for m, rs in by_method.items():
+        per_seed = [episodes_to_threshold(r["returns"], thr) for r in rs]
+        summary[m] = {
+            "episodes_to_threshold_mean_curve": episodes_to_threshold(_mean_returns(rs), thr),
+            "episodes_to_threshold_per_seed": per_seed,
+            "final_return_mean": float(np.mean([final_return(r["returns"]) for r in rs])),
+            "final_return_std": float(np.std([final_return(r["returns"]) for r in rs])),
+            "success_rate": [r["evaluation"]["success_rate"] for r in rs],
+            "mean_force_n": [r["evaluation"]["mean_force_n"] for r in rs],
+            "wall_s": [r["wall_s"] for r in rs],
+        }
+    e_direct = summary["direct"]["episodes_to_threshold_mean_curve"]
+    e_wdpd = summary["wdpd"]["episodes_to_threshold_mean_curve"]
+    headline = {
+        "threshold": thr, "direct_final_return": direct_final,
+        "episodes_direct": e_direct, "episodes_wdpd": e_wdpd,
+        "ratio_direct_over_wdpd": (e_direct / e_wdpd) if e_direct and e_wdpd else None,
+        "wdpd_final_ge_direct": summary["wdpd"]["final_return_mean"] >= direct_final,
+        "wdpd_success_rate_mean": float(np.mean(summary["wdpd"]["success_rate"])),
+    }
+    data = {"group": cfg.group, "target": target, "sources": labels, "headline": headline, "summary": summary,
+            "curves": curves, "similarity": sims, "runs": runs,
+            "settings": {"ddpg": cfg.ddpg.as_dict(), "similarity": asdict(cfg.similarity), "seeds": cfg.seeds}}
+    _write(cfg, "fig8", data)
+    _plot_curves(Path(cfg.results_dir) / f"fig8_{cfg.group}.png", curves,
+                 f"Fig. 8 ({cfg.group}): five methods, mean +- std over {cfg.seeds} seeds", cfg.ddpg.warmup_episodes)
+    return data
+
+
+def _mean_returns(runs: list[dict]) -> list[float]:
+    return np.mean([r["returns"] for r in runs], axis=0).tolist()
+
+
+def fig9(cfg: ExperimentConfig) -> dict:
+    """Testing (needs fig8's agents of seed 0 under runs_dir)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from app.control.etcl import Gains
+    from app.learning.agent import load_agent
+    from app.learning.envs import peg_in_hole
+    from app.learning.evaluation import evaluate_policy
+    from app.learning.seeding import evaluation_seed
+    from app.presets import preset
+
+    target, _, _ = _labels(cfg.group)
+    obj = preset(cfg.group, target).assembly.spec.model_dump(mode="json")
+    base_env = peg_in_hole(obj, None)()
+    etcl = base_env.unwrapped.gains
+    base_env.close()
+    controllers: dict[str, tuple[Gains, object]] = {
+        "constant small (ETCL x0.5)": (etcl.scaled(0.5), None),
+        "constant large (ETCL x2)": (etcl.scaled(2.0), None),
+    }
+    for m in ("direct", "wdpd", "equal"):
+        d = Path(cfg.runs_dir) / cfg.group / f"fig8_{m}" / "seed0"
+        controllers[m] = (etcl, load_agent(d).act)
+    results, traces = {}, {}
+    for name, (gains, policy) in controllers.items():
+        env_fn = peg_in_hole(obj, gains)
+        results[name] = evaluate_policy(env_fn, policy, cfg.eval_starts)
+        env = env_fn()
+        obs, _ = env.reset(seed=evaluation_seed(0))
+        tr = {"force": [], "moment": [], "gain_scale": [], "tcp": []}
+        done = False
+        while not done:
+            a = np.zeros(6, np.float32) if policy is None else np.asarray(policy(obs), np.float32)
+            obs, _, term, trunc, info = env.step(a)
+            w = np.asarray(info["contact_wrench"], float)
+            tr["force"].append(w[:3].tolist())
+            tr["moment"].append(w[3:].tolist())
+            tr["gain_scale"].append((1.0 + a).tolist())
+            tr["tcp"].append(np.asarray(info["p"], float).tolist())
+            done = term or trunc
+        env.close()
+        traces[name] = tr
+    fig, axes = plt.subplots(3, len(traces), figsize=(3.2 * len(traces), 7), sharex="col")
+    for c, (name, tr) in enumerate(traces.items()):
+        t = np.arange(len(tr["force"]))
+        axes[0, c].plot(t, np.array(tr["force"]))
+        axes[0, c].set_title(name, fontsize=8)
+        axes[1, c].plot(t, np.array(tr["moment"]))
+        axes[2, c].plot(t, np.array(tr["gain_scale"]))
+    axes[0, 0].set_ylabel("F (N)")
+    axes[1, 0].set_ylabel("M (N m)")
+    axes[2, 0].set_ylabel("K_eff / K")
+    fig.tight_layout()
+    fig.savefig(Path(cfg.results_dir) / f"fig9_{cfg.group}.png", dpi=100)
+    plt.close(fig)
+    data = {"group": cfg.group, "target": target, "evaluation": results, "traces": traces}
+    _write(cfg, "fig9", data)
+    return data
+
+
+EXPERIMENTS = {"fig6": fig6, "fig7": fig7, "fig8": fig8, "fig9": fig9}
