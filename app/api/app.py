@@ -1,0 +1,78 @@
+"""The FastAPI application factory: `create_app(settings=None, dispatcher=None)`."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.utils import get_openapi
+from starlette.concurrency import run_in_threadpool
+
+from app.api.dispatch import JobDispatcher, NoopDispatcher
+from app.api.errors import install_error_handlers
+from app.api.limits import BodySizeLimit
+from app.api.metrics import Metrics, MetricsMiddleware
+from app.api.routers import controllers, health, keys, objects, reconfigurations
+from app.api.schemas import ControllerCreate
+from app.registry.db import Database
+from app.registry.store import LocalArtefactStore
+from app.settings import Settings, get_settings
+
+API_PREFIX = "/api/v1"
+log = logging.getLogger("refit.api")
+
+DESCRIPTION = """The Refit registry: assembly objects, source and reconfigured controllers, trained agents
+and reconfiguration jobs. Authenticate with `X-API-Key` (scopes read < write < admin). Every error
+is `{"detail": message, "errors": [{"field", "reason"}]}`. Lists are paginated with `limit` and the
+opaque `cursor` from `next_cursor`. POSTs that create accept an `Idempotency-Key` header."""
+
+
+def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | None = None) -> FastAPI:
+    """Build the API. `dispatcher` receives each new job's id (default: none, jobs stay queued)."""
+    settings = settings or get_settings()
+    db = Database(settings.sqlalchemy_url)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.migrate_on_start:
+            from app.registry.migrate import prestart
+
+            await run_in_threadpool(prestart, settings)
+        app.state.store = LocalArtefactStore(settings.store_dir)
+        yield
+        db.dispose()
+
+    app = FastAPI(title="Refit registry", version="1", description=DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.db = db
+    app.state.store = LocalArtefactStore(settings.store_dir)
+    app.state.dispatcher = dispatcher or NoopDispatcher()
+    app.state.metrics = Metrics(db)
+
+    install_error_handlers(app)
+    for module in (objects, controllers, reconfigurations, keys, health):
+        app.include_router(module.router, prefix=API_PREFIX)
+
+    # Outermost first: metrics see every answer, including the limit's 413s.
+    app.add_middleware(BodySizeLimit, json_limit=settings.max_json_body_bytes, upload_limit=settings.max_upload_bytes)
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"], allow_headers=["*"])
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+
+    def openapi() -> dict:
+        # The controller route parses its body by hand (JSON or multipart); add its JSON schema here.
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            comps = schema.setdefault("components", {}).setdefault("schemas", {})
+            extra = ControllerCreate.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in extra.pop("$defs", {}).items():
+                comps.setdefault(name, sub)
+            comps["ControllerCreate"] = extra
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app

@@ -1,0 +1,108 @@
+"""Every FastAPI dependency in one place: settings, database session, store, auth, idempotency, paging."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Header, Query, Request, Security
+from fastapi.security import APIKeyHeader
+from sqlalchemy.orm import Session
+
+from app.api.dispatch import JobDispatcher
+from app.api.errors import ApiError
+from app.api.idempotency import Idempotency
+from app.api.pagination import DEFAULT_LIMIT, MAX_LIMIT
+from app.registry.keys import find_key, scope_allows
+from app.registry.store import ArtefactStore
+from app.settings import Settings
+
+api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="An API key (scopes read < write < admin).")
+
+
+def get_settings_dep(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    with request.app.state.db.session() as session:
+        yield session
+
+
+def get_store(request: Request) -> ArtefactStore:
+    return request.app.state.store
+
+
+def get_dispatcher(request: Request) -> JobDispatcher:
+    return request.app.state.dispatcher
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+StoreDep = Annotated[ArtefactStore, Depends(get_store)]
+DispatcherDep = Annotated[JobDispatcher, Depends(get_dispatcher)]
+
+
+@dataclass(frozen=True)
+class Principal:
+    """The caller, as identified by its API key."""
+
+    key_id: int
+    scope: str
+
+
+def require(scope: str) -> Callable[..., Principal]:
+    """A dependency that admits keys of at least `scope`: 401 without a valid key, 403 if short."""
+
+    def dependency(session: SessionDep, key: Annotated[str | None, Security(api_key_header)] = None) -> Principal:
+        if not key:
+            raise ApiError(401, "missing API key: send it in the X-API-Key header")
+        row = find_key(session, key)
+        if row is None:
+            raise ApiError(401, "unknown or revoked API key")
+        if not scope_allows(row.scope, scope):
+            raise ApiError(403, f"this key has scope {row.scope!r}; this operation needs {scope!r}")
+        return Principal(key_id=row.id, scope=row.scope)
+
+    dependency.__name__ = f"require_{scope}"
+    return dependency
+
+
+ReadKey = Annotated[Principal, Depends(require("read"))]
+WriteKey = Annotated[Principal, Depends(require("write"))]
+AdminKey = Annotated[Principal, Depends(require("admin"))]
+
+
+def get_idempotency(
+    request: Request,
+    principal: WriteKey,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            alias="Idempotency-Key", min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$",
+            description="Optional: repeat a POST safely; the same key and body return the first response.",
+        ),
+    ] = None,
+) -> Idempotency:
+    route = request.scope.get("route")
+    path = getattr(route, "path", request.url.path)
+    return Idempotency(key=idempotency_key, route=f"{request.method} {path}", api_key_id=principal.key_id)
+
+
+IdempotencyDep = Annotated[Idempotency, Depends(get_idempotency)]
+
+
+@dataclass(frozen=True)
+class PageParams:
+    limit: int
+    cursor: str | None
+
+
+def page_params(
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT, description=f"Items per page (1-{MAX_LIMIT}).")] = DEFAULT_LIMIT,
+    cursor: Annotated[str | None, Query(max_length=200, description="`next_cursor` of the previous page.")] = None,
+) -> PageParams:
+    return PageParams(limit=limit, cursor=cursor)
+
+
+PageDep = Annotated[PageParams, Depends(page_params)]

@@ -1,0 +1,109 @@
+"""One error shape for every failure: {"detail": message, "errors": [{"field", "reason"}]}.
+
+Request-validation errors go through `app.control.geometry.field_errors_from_pydantic`, the same
+function the CLI uses, so a REST client reads the CLI's field paths and reasons.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.control.geometry import FieldError, GeometryError, field_errors_from_pydantic
+
+log = logging.getLogger("refit.api")
+
+
+class ErrorItem(BaseModel):
+    field: str = Field(description="Dotted path of the offending field, e.g. section.vertices_mm.")
+    reason: str
+
+
+class ErrorBody(BaseModel):
+    """Every 4xx and 5xx answer."""
+
+    detail: str = Field(description="A readable message.")
+    errors: list[ErrorItem] = Field(default_factory=list, description="One entry per bad field (may be empty).")
+
+    model_config = {"json_schema_extra": {"examples": [{"detail": "section.vertices_mm: the polygon has zero area", "errors": [{"field": "section.vertices_mm", "reason": "the polygon has zero area"}]}]}}
+
+
+class ApiError(Exception):
+    """Raised anywhere below a route; rendered as `ErrorBody` with its status."""
+
+    def __init__(self, status: int, detail: str, errors: list[FieldError] | None = None, headers: dict[str, str] | None = None):
+        self.status = status
+        self.detail = detail
+        self.errors = errors or []
+        self.headers = headers
+        super().__init__(detail)
+
+
+def field_error(status: int, field: str, reason: str) -> ApiError:
+    return ApiError(status, f"{field}: {reason}", [FieldError(field, reason)])
+
+
+class BodyTooLarge(StarletteHTTPException):
+    """Raised while the body streams in, as soon as it passes the limit."""
+
+    def __init__(self, limit: int):
+        super().__init__(413, f"request body larger than {limit} bytes")
+
+
+def error_response(status: int, detail: str, errors: list[FieldError] | None = None, headers: dict[str, str] | None = None) -> JSONResponse:
+    body = {"detail": detail, "errors": [{"field": e.field, "reason": e.reason} for e in errors or []]}
+    return JSONResponse(body, status_code=status, headers=headers)
+
+
+class _ErrorList:
+    """Lets `field_errors_from_pydantic` read FastAPI's error list like a pydantic ValidationError."""
+
+    def __init__(self, errors: list[dict[str, Any]]):
+        self._errors = errors
+
+    def errors(self, include_url: bool = False) -> list[dict[str, Any]]:
+        return self._errors
+
+
+def request_field_errors(errors: list[dict[str, Any]]) -> list[FieldError]:
+    out: list[FieldError] = []
+    for err in errors:
+        loc = tuple(err.get("loc", ()))
+        if err.get("type") == "json_invalid":
+            out.append(FieldError("(body)", f"not valid JSON ({err.get('ctx', {}).get('error', err['msg'])})"))
+            continue
+        # Drop the location kind (body, query, path, header): the field's own path is what users know.
+        prefix = loc[:1] if loc and loc[0] in ("body", "query", "path", "header", "cookie") else ()
+        fe = field_errors_from_pydantic(_ErrorList([err]), prefix=prefix)  # type: ignore[arg-type]
+        out.extend(fe)
+    return out
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
+        return error_response(exc.status, exc.detail, exc.errors, exc.headers)
+
+    @app.exception_handler(GeometryError)
+    async def _geometry_error(_: Request, exc: GeometryError) -> JSONResponse:
+        return error_response(422, str(exc), exc.errors)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = request_field_errors(list(exc.errors()))
+        return error_response(422, "; ".join(str(e) for e in errors) or "invalid request", errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return error_response(exc.status_code, str(exc.detail), headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return error_response(500, f"internal error ({type(exc).__name__}); the request changed nothing")

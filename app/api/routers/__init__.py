@@ -1,0 +1,26 @@
+"""One router per resource. `responses(...)` documents the error answers a route can give."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from app.api.errors import ErrorBody
+
+_REASONS = {
+    401: "No API key, or an unknown or revoked one.",
+    403: "The key's scope is too small.",
+    404: "No such resource.",
+    409: "Conflicts with the registry's state (or an Idempotency-Key reused with another body).",
+    413: "The request body is over the size limit.",
+    415: "The body is neither JSON nor multipart/form-data.",
+    422: "A field is invalid; `errors` names each one with the reason.",
+    500: "An internal error; nothing was stored.",
+}
+
+
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI entries for the given error statuses, plus the ones every authenticated route can give."""
+    out: dict[int | str, dict[str, Any]] = {}
+    for code in sorted({401, 403, 422, 413, *codes}):
+        out[code] = {"model": ErrorBody, "description": _REASONS[code]}
+    return out

@@ -1,0 +1,288 @@
+"""/api/v1/controllers: source controllers (gains, optionally a safetensors agent) and downloads."""
+
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from safetensors import SafetensorError, safe_open
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+
+from app.api.deps import IdempotencyDep, PageDep, ReadKey, SessionDep, StoreDep
+from app.api.errors import ApiError, field_error
+from app.api.idempotency import Idempotency, body_hash
+from app.api.pagination import paginate
+from app.api.routers import responses
+from app.api.schemas import ControllerCreate, ControllerOut, Page
+from app.control.geometry import FieldError, field_errors_from_pydantic
+from app.registry.models import Artefact, AssemblyObjectRow, Controller
+from app.registry.store import ArtefactCorrupted, ArtefactNotFound, ArtefactStore
+
+router = APIRouter(prefix="/controllers", tags=["controllers"])
+SAFETENSORS = "application/vnd.safetensors"
+AGENT_PARTS = ("actor", "critic")
+
+_MULTIPART_SCHEMA = {
+    "type": "object",
+    "required": ["object_id", "gains"],
+    "properties": {
+        "object_id": {"type": "integer", "minimum": 1},
+        "name": {"type": "string", "maxLength": 200},
+        "gains": {"type": "string", "description": 'JSON text: {"x": m/N, "y", "z", "alpha": rad/(N m), "beta", "gamma"}'},
+        "metrics": {"type": "string", "description": "JSON text of an object (optional)."},
+        "actor": {"type": "string", "format": "binary", "description": "Actor weights, safetensors."},
+        "critic": {"type": "string", "format": "binary", "description": "Critic weights, safetensors."},
+    },
+}
+_CREATE_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/ControllerCreate"}},
+            "multipart/form-data": {"schema": _MULTIPART_SCHEMA, "encoding": {"actor": {"contentType": "application/octet-stream"}, "critic": {"contentType": "application/octet-stream"}}},
+        },
+    }
+}
+
+
+def controller_out(row: Controller, artefacts: dict[str, int]) -> ControllerOut:
+    agent = None
+    if row.actor_digest and row.critic_digest:
+        agent = {
+            "actor": {"digest": row.actor_digest, "size_bytes": artefacts.get(row.actor_digest, 0)},
+            "critic": {"digest": row.critic_digest, "size_bytes": artefacts.get(row.critic_digest, 0)},
+        }
+    return ControllerOut.model_validate(
+        {
+            "id": row.id, "object_id": row.object_id, "kind": row.kind, "name": row.name, "gains": row.gains,
+            "metrics": row.metrics, "agent": agent, "bundle_digest": row.bundle_digest,
+            "parent_job_id": row.parent_job_id, "source_controller_ids": row.source_controller_ids,
+            "created_at": row.created_at,
+        }
+    )
+
+
+def _sizes(session: Session, rows: list[Controller]) -> dict[str, int]:
+    digests = {d for r in rows for d in (r.actor_digest, r.critic_digest) if d}
+    if not digests:
+        return {}
+    return dict(session.execute(select(Artefact.digest, Artefact.size_bytes).where(Artefact.digest.in_(digests))).tuples())
+
+
+def _check_safetensors(part: str) -> Any:
+    def check(path: Path) -> None:
+        # The safetensors library parses the header and checks that the offsets cover the file;
+        # nothing is unpickled, whatever the bytes are.
+        try:
+            with safe_open(str(path), framework="numpy") as f:
+                if not list(f.keys()):
+                    raise field_error(422, part, "the safetensors file holds no tensors")
+        except SafetensorError as exc:
+            raise field_error(422, part, f"not a safetensors file ({exc})") from None
+
+    return check
+
+
+@dataclass
+class _Staged:
+    """Artefacts written by this request; removed again unless the request commits."""
+
+    store: ArtefactStore
+    created: list[str] = field(default_factory=list)
+    digests: dict[str, tuple[str, int]] = field(default_factory=dict)
+
+    def discard_unreferenced(self, session: Session) -> None:
+        for digest in self.created:
+            if session.get(Artefact, digest) is None:
+                self.store.delete(digest)
+
+
+async def _parse(request: Request) -> tuple[ControllerCreate, dict[str, UploadFile]]:
+    ctype = request.headers.get("content-type", "").lower()
+    errors: list[FieldError] = []
+    files: dict[str, UploadFile] = {}
+    if ctype.startswith("multipart/form-data"):
+        form = await request.form(max_files=2, max_fields=8)
+        data: dict[str, Any] = {}
+        for key, value in form.multi_items():
+            if key in AGENT_PARTS:
+                if not isinstance(value, UploadFile):
+                    errors.append(FieldError(key, "must be a file"))
+                else:
+                    files[key] = value
+            elif key in ("gains", "metrics"):
+                try:
+                    data[key] = json.loads(value) if isinstance(value, str) else None
+                except json.JSONDecodeError as exc:
+                    errors.append(FieldError(key, f"not valid JSON ({exc.msg})"))
+            elif key in ("object_id", "name"):
+                data[key] = value if isinstance(value, str) else None
+            else:
+                errors.append(FieldError(key, "unknown field"))
+    elif ctype.startswith("application/json"):
+        try:
+            data = await request.json()
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise field_error(422, "(body)", f"not valid JSON ({exc})") from None
+        if not isinstance(data, dict):
+            raise field_error(422, "(body)", "must be a JSON object")
+    else:
+        raise ApiError(415, "send application/json (gains only) or multipart/form-data (gains and an agent)")
+    try:
+        spec = ControllerCreate.model_validate(data)
+    except ValidationError as exc:
+        errors.extend(field_errors_from_pydantic(exc))
+    if len(files) == 1:
+        missing = next(p for p in AGENT_PARTS if p not in files)
+        errors.append(FieldError(missing, f"an agent needs both actor and critic; {missing} is missing"))
+    if errors:
+        raise ApiError(422, "; ".join(str(e) for e in errors), errors)
+    return spec, files
+
+
+def _register(session: Session, store: ArtefactStore, idem: Idempotency, spec: ControllerCreate, files: dict[str, UploadFile]) -> JSONResponse:
+    staged = _Staged(store)
+    try:
+        for part in AGENT_PARTS:
+            if part in files:
+                put = store.put(files[part].file, validate=_check_safetensors(part))
+                if put.created:
+                    staged.created.append(put.digest)
+                staged.digests[part] = (put.digest, put.size_bytes)
+        payload = {**spec.model_dump(mode="json"), "agent": {p: d for p, (d, _) in staged.digests.items()}}
+        h = body_hash(payload)
+        if (replayed := idem.replay(session, h)) is not None:
+            return replayed
+        if session.get(AssemblyObjectRow, spec.object_id) is None:
+            raise field_error(422, "object_id", f"no object with id {spec.object_id}")
+        for digest, size in staged.digests.values():
+            if session.get(Artefact, digest) is None:
+                session.add(Artefact(digest=digest, size_bytes=size, media_type=SAFETENSORS))
+        row = Controller(
+            object_id=spec.object_id, kind="source", name=spec.name, gains=spec.gains.model_dump(), metrics=spec.metrics,
+            actor_digest=staged.digests.get("actor", (None,))[0], critic_digest=staged.digests.get("critic", (None,))[0],
+            source_controller_ids=[],
+        )
+        session.add(row)
+        session.flush()
+        body = controller_out(row, {d: s for d, s in staged.digests.values()}).model_dump(mode="json")
+        idem.record(session, h, 201, body)
+        try:
+            session.commit()
+        except IntegrityError:
+            session.rollback()
+            if (replayed := idem.replay(session, h)) is not None:
+                staged.discard_unreferenced(session)
+                return replayed
+            raise
+    except BaseException:
+        session.rollback()
+        staged.discard_unreferenced(session)
+        raise
+    return JSONResponse(body, status_code=201, headers={"Location": f"/api/v1/controllers/{row.id}"})
+
+
+@router.post("", status_code=201, response_model=ControllerOut, responses=responses(409, 415), openapi_extra=_CREATE_BODY)
+async def create_controller(request: Request, session: SessionDep, store: StoreDep, idem: IdempotencyDep) -> JSONResponse:
+    """Register a source controller for a stored object.
+
+    JSON (gains only) or multipart/form-data with `gains` as JSON text and the agent's `actor` and
+    `critic` as safetensors files. Anything that is not safetensors is refused; a request that
+    fails stores neither a row nor a file.
+    """
+    spec, files = await _parse(request)
+    try:
+        return await run_in_threadpool(_register, session, store, idem, spec, files)
+    finally:
+        for f in files.values():
+            await f.close()
+
+
+@router.get("", response_model=Page[ControllerOut], responses=responses())
+def list_controllers(
+    session: SessionDep,
+    _: ReadKey,
+    page: PageDep,
+    object_id: Annotated[int | None, Query(description="Only controllers of this object.")] = None,
+    kind: Annotated[Literal["source", "reconfigured"] | None, Query()] = None,
+) -> Page[ControllerOut]:
+    stmt = select(Controller)
+    if object_id is not None:
+        stmt = stmt.where(Controller.object_id == object_id)
+    if kind is not None:
+        stmt = stmt.where(Controller.kind == kind)
+    rows, nxt = paginate(session, stmt, Controller.id, page.limit, page.cursor)
+    sizes = _sizes(session, rows)
+    return Page[ControllerOut](items=[controller_out(r, sizes) for r in rows], next_cursor=nxt)
+
+
+def _get(session: Session, controller_id: int) -> Controller:
+    row = session.get(Controller, controller_id)
+    if row is None:
+        raise ApiError(404, f"no controller with id {controller_id}")
+    return row
+
+
+@router.get("/{controller_id}", response_model=ControllerOut, responses=responses(404))
+def get_controller(controller_id: int, session: SessionDep, _: ReadKey) -> ControllerOut:
+    row = _get(session, controller_id)
+    return controller_out(row, _sizes(session, [row]))
+
+
+_DOWNLOAD = {
+    200: {
+        "description": "The artefact's bytes; ETag is its sha256, Digest its base64 sha-256.",
+        "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        "headers": {
+            "ETag": {"schema": {"type": "string"}, "description": "Quoted sha256 hex digest."},
+            "Digest": {"schema": {"type": "string"}, "description": "sha-256=<base64 of the digest> (RFC 3230)."},
+        },
+    },
+    304: {"description": "If-None-Match matched the ETag."},
+    **responses(404, 500),
+}
+
+
+@router.get("/{controller_id}/agent", response_class=Response, responses=_DOWNLOAD)
+def download_agent(
+    controller_id: int,
+    session: SessionDep,
+    store: StoreDep,
+    _: ReadKey,
+    part: Annotated[Literal["actor", "critic", "bundle"], Query(description="Which artefact.")] = "actor",
+    if_none_match: Annotated[str | None, Header(alias="If-None-Match", max_length=200)] = None,
+) -> Response:
+    """Download the agent's actor or critic (safetensors) or, from step 6, the bundle; the digest is checked first."""
+    row = _get(session, controller_id)
+    digest = {"actor": row.actor_digest, "critic": row.critic_digest, "bundle": row.bundle_digest}[part]
+    if digest is None:
+        raise ApiError(404, f"controller {controller_id} has no {part}")
+    etag = f'"{digest}"'
+    if if_none_match is not None and etag in [t.strip() for t in if_none_match.split(",")]:
+        return Response(status_code=304, headers={"ETag": etag})
+    try:
+        data = store.get(digest)
+    except ArtefactNotFound:
+        raise ApiError(500, f"artefact {digest} is registered but missing from the store") from None
+    except ArtefactCorrupted as exc:
+        raise ApiError(500, str(exc)) from None
+    suffix = "safetensors" if part != "bundle" else "bundle"
+    return Response(
+        data,
+        media_type="application/octet-stream",
+        headers={
+            "ETag": etag,
+            "Digest": "sha-256=" + base64.b64encode(bytes.fromhex(digest)).decode(),
+            "Content-Disposition": f'attachment; filename="controller-{controller_id}-{part}.{suffix}"',
+        },
+    )

@@ -1,0 +1,41 @@
+"""/api/v1/keys: API keys (admin scope). A new key is shown once, in the creation response."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+
+from app.api.deps import AdminKey, PageDep, SessionDep
+from app.api.errors import ApiError
+from app.api.pagination import paginate
+from app.api.routers import responses
+from app.api.schemas import KeyCreate, KeyCreated, KeyOut, Page
+from app.registry.keys import create_key
+from app.registry.models import ApiKey
+
+router = APIRouter(prefix="/keys", tags=["keys"])
+
+
+@router.post("", status_code=201, response_model=KeyCreated, responses=responses())
+def create_api_key(spec: KeyCreate, session: SessionDep, _: AdminKey) -> JSONResponse:
+    row, plain = create_key(session, spec.scope, spec.label)
+    session.commit()
+    body = KeyCreated.model_validate({**KeyOut.model_validate(row, from_attributes=True).model_dump(), "key": plain})
+    return JSONResponse(body.model_dump(mode="json"), status_code=201)
+
+
+@router.get("", response_model=Page[KeyOut], responses=responses())
+def list_api_keys(session: SessionDep, _: AdminKey, page: PageDep) -> Page[KeyOut]:
+    rows, nxt = paginate(session, select(ApiKey), ApiKey.id, page.limit, page.cursor)
+    return Page[KeyOut](items=[KeyOut.model_validate(r, from_attributes=True) for r in rows], next_cursor=nxt)
+
+
+@router.delete("/{key_id}", status_code=204, responses=responses(404))
+def revoke_api_key(key_id: int, session: SessionDep, _: AdminKey) -> Response:
+    row = session.get(ApiKey, key_id)
+    if row is None:
+        raise ApiError(404, f"no API key with id {key_id}")
+    row.revoked = True
+    session.commit()
+    return Response(status_code=204)

@@ -1,0 +1,119 @@
+"""/api/v1/objects: assembly objects (the geometry contract) and their ETCL gains."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Body, Query, Response
+from fastapi.responses import JSONResponse
+from sqlalchemy import exists, select
+from sqlalchemy.exc import IntegrityError
+
+from app.api.deps import IdempotencyDep, PageDep, ReadKey, SessionDep, WriteKey
+from app.api.errors import ApiError, field_error
+from app.api.idempotency import body_hash
+from app.api.pagination import paginate
+from app.api.routers import responses
+from app.api.schemas import EtclOut, ObjectOut, Page
+from app.control.etcl import Gains, Reference, features, reconfigure
+from app.control.geometry import AssemblyObject, parse_assembly_object
+from app.registry.models import AssemblyObjectRow, Controller, Job
+
+router = APIRouter(prefix="/objects", tags=["objects"])
+
+
+def object_out(row: AssemblyObjectRow) -> ObjectOut:
+    return ObjectOut.model_validate({"id": row.id, "name": row.name, "geometry": row.geometry, "features": row.features, "created_at": row.created_at})
+
+
+def get_object_row(session: SessionDep, object_id: int) -> AssemblyObjectRow:
+    row = session.get(AssemblyObjectRow, object_id)
+    if row is None:
+        raise ApiError(404, f"no object with id {object_id}")
+    return row
+
+
+@router.post("", status_code=201, response_model=ObjectOut, responses=responses(409))
+def create_object(spec: Annotated[AssemblyObject, Body()], session: SessionDep, idem: IdempotencyDep) -> JSONResponse:
+    """Store an assembly object; the answer holds its features (R_hat, area, shape scales, plant gains).
+
+    Bad geometry gets 422 with the field path and the reason, as in `refit geometry show`.
+    """
+    geometry = spec.model_dump(mode="json")
+    h = body_hash(geometry)
+    if (replayed := idem.replay(session, h)) is not None:
+        return replayed
+    assembly = parse_assembly_object(spec)  # geometric checks; GeometryError -> 422
+    row = AssemblyObjectRow(name=spec.name, geometry=geometry, features=features(assembly))
+    session.add(row)
+    session.flush()
+    body = object_out(row).model_dump(mode="json")
+    idem.record(session, h, 201, body)
+    try:
+        session.commit()
+    except IntegrityError:  # a concurrent request with the same Idempotency-Key won
+        session.rollback()
+        if (replayed := idem.replay(session, h)) is not None:
+            return replayed
+        raise
+    return JSONResponse(body, status_code=201, headers={"Location": f"/api/v1/objects/{row.id}"})
+
+
+@router.get("", response_model=Page[ObjectOut], responses=responses())
+def list_objects(
+    session: SessionDep,
+    _: ReadKey,
+    page: PageDep,
+    name: Annotated[str | None, Query(max_length=200, description="Only objects with exactly this name.")] = None,
+) -> Page[ObjectOut]:
+    stmt = select(AssemblyObjectRow)
+    if name is not None:
+        stmt = stmt.where(AssemblyObjectRow.name == name)
+    rows, nxt = paginate(session, stmt, AssemblyObjectRow.id, page.limit, page.cursor)
+    return Page[ObjectOut](items=[object_out(r) for r in rows], next_cursor=nxt)
+
+
+@router.get("/{object_id}", response_model=ObjectOut, responses=responses(404))
+def get_object(object_id: int, session: SessionDep, _: ReadKey) -> ObjectOut:
+    return object_out(get_object_row(session, object_id))
+
+
+@router.delete("/{object_id}", status_code=204, responses=responses(404, 409))
+def delete_object(object_id: int, session: SessionDep, _: WriteKey) -> Response:
+    """Delete an object; 409 while a controller or an unfinished job uses it."""
+    row = get_object_row(session, object_id)
+    if session.scalar(select(exists().where(Controller.object_id == object_id))):
+        raise ApiError(409, f"object {object_id} is used by a controller; delete is refused")
+    if session.scalar(select(exists().where(Job.target_object_id == object_id, Job.state.in_(("queued", "running"))))):
+        raise ApiError(409, f"object {object_id} is the target of an unfinished job; delete is refused")
+    session.delete(row)
+    try:
+        session.commit()
+    except IntegrityError:  # a controller was added meanwhile; the foreign key refuses the delete
+        session.rollback()
+        raise ApiError(409, f"object {object_id} is used by a controller; delete is refused") from None
+    return Response(status_code=204)
+
+
+@router.get("/{object_id}/etcl", response_model=EtclOut, responses=responses(404))
+def etcl_gains(
+    object_id: int,
+    session: SessionDep,
+    _: ReadKey,
+    reference: Annotated[list[int], Query(min_length=1, max_length=16, description="Reference controller id (repeatable).")],
+    law: Annotated[Literal["theorem", "paper"], Query(description="theorem (eq. 13) or paper (eq. 14).")] = "theorem",
+) -> EtclOut:
+    """ETCL gains for this object, predicted from each reference controller's object and gains."""
+    target = parse_assembly_object(get_object_row(session, object_id).geometry)
+    refs, ids = [], []
+    for cid in reference:
+        ctrl = session.get(Controller, cid)
+        if ctrl is None:
+            raise field_error(422, "reference", f"no controller with id {cid}")
+        obj = session.get(AssemblyObjectRow, ctrl.object_id)
+        assert obj is not None  # the foreign key keeps it
+        refs.append(Reference(assembly=parse_assembly_object(obj.geometry), gains=Gains.from_dict(ctrl.gains)))
+        ids.append((ctrl.id, obj.id))
+    result = reconfigure(target, refs, law).as_dict()
+    per_ref = [{"controller_id": c, "object_id": o, **p} for (c, o), p in zip(ids, result["per_reference"])]
+    return EtclOut(object_id=object_id, law=law, gains=result["gains"], per_reference=per_ref, spread=result["spread"])

@@ -1,0 +1,174 @@
+"""Request and response bodies of the REST API (pydantic); the OpenAPI document is built from these."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.control.geometry import AssemblyObject
+
+T = TypeVar("T")
+Positive = Field(gt=0, le=1e3, allow_inf_nan=False)
+
+
+class Page(BaseModel, Generic[T]):
+    """One page of a list, in ascending id order; pass `next_cursor` as `cursor` for the next one."""
+
+    items: list[T]
+    next_cursor: str | None = Field(description="Null on the last page.")
+
+
+class Features(BaseModel):
+    """Geometric features of an object (as `refit geometry show --json`)."""
+
+    name: str
+    R_hat_mm: float = Field(description="Largest distance from the outline to the area centroid.")
+    area_mm2: float
+    centroid_mm: list[float] = Field(description="Centroid in the frame the section was given in.")
+    depth_mm: float
+    shape_scale: dict[str, float] = Field(description="Dimensionless shape scales s_x, s_y, s_z, s_alpha, s_beta.")
+    plant_gain: dict[str, float] = Field(description="Contact stiffness per component: N/m (x, y, z), N m/rad (alpha, beta).")
+
+
+class ObjectOut(BaseModel):
+    id: int
+    name: str
+    geometry: AssemblyObject
+    features: Features
+    created_at: dt.datetime
+
+
+class GainsModel(BaseModel):
+    """Compliance gains K: m/N for x, y, z; rad/(N m) for alpha, beta, gamma."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        title="Gains",
+        json_schema_extra={"examples": [{"x": 3.39e-5, "y": 3.39e-5, "z": 5.0e-5, "alpha": 1.2e-2, "beta": 1.2e-2, "gamma": 8.0e-3}]},
+    )
+    x: float = Positive
+    y: float = Positive
+    z: float = Positive
+    alpha: float = Positive
+    beta: float = Positive
+    gamma: float = Positive
+
+
+class ControllerCreate(BaseModel):
+    """A source controller: gains for a stored object. As multipart, `gains` and `metrics` are JSON text
+    fields and `actor`/`critic` are safetensors files (both or neither)."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"object_id": 1, "name": "cuboid-A1 tuned", "gains": GainsModel.model_config["json_schema_extra"]["examples"][0], "metrics": {}}]  # type: ignore[index]
+        },
+    )
+    object_id: int = Field(ge=1)
+    name: str = Field("", max_length=200)
+    gains: GainsModel
+    metrics: dict[str, Any] = Field(default_factory=dict, description="Free-form evaluation figures.")
+
+
+class ArtefactRef(BaseModel):
+    digest: str = Field(description="sha256, lower-case hex.")
+    size_bytes: int
+
+
+class AgentOut(BaseModel):
+    actor: ArtefactRef
+    critic: ArtefactRef
+
+
+class ControllerOut(BaseModel):
+    id: int
+    object_id: int
+    kind: Literal["source", "reconfigured"]
+    name: str
+    gains: GainsModel
+    metrics: dict[str, Any]
+    agent: AgentOut | None = Field(description="The trained DDPG agent, if one was uploaded or trained.")
+    bundle_digest: str | None
+    parent_job_id: int | None = Field(description="The job that produced it (reconfigured controllers).")
+    source_controller_ids: list[int] = Field(description="Lineage: the source controllers it was transferred from.")
+    created_at: dt.datetime
+
+
+class EtclReference(BaseModel):
+    controller_id: int
+    object_id: int
+    reference: str = Field(description="The reference object's name.")
+    constant: dict[str, float]
+    gains: dict[str, float]
+
+
+class EtclOut(BaseModel):
+    """ETCL gains for the object, from the reference controllers' objects and gains."""
+
+    object_id: int
+    law: Literal["theorem", "paper"]
+    gains: GainsModel
+    per_reference: list[EtclReference]
+    spread: dict[str, float] = Field(description="(max - min) / mean of the references' predictions.")
+
+
+class ReconfigurationCreate(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"target_object_id": 5, "source_controller_ids": [1, 2], "method": "wdpd", "episodes": 200, "seed": 0}]},
+    )
+    target_object_id: int = Field(ge=1)
+    source_controller_ids: list[int] | None = Field(
+        None, min_length=1, max_length=64, description="Default: every source controller in the registry."
+    )
+    method: Literal["wdpd"] = Field("wdpd", description="Weighted dimensional policy distillation (the paper's method).")
+    law: Literal["theorem", "paper"] = Field("theorem", description="The ETCL law for the gains.")
+    episodes: int = Field(200, ge=1, le=100_000)
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+
+
+class JobOut(BaseModel):
+    id: int
+    kind: Literal["reconfigure", "train"]
+    state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    stage: str | None
+    progress: float = Field(ge=0, le=1)
+    message: str | None
+    error: str | None
+    target_object_id: int | None
+    params: dict[str, Any]
+    result: dict[str, Any] | None = Field(description="Filled by the pipeline; holds `controller_id` once succeeded.")
+    attempts: int
+    cancel_requested: bool
+    heartbeat_at: dt.datetime | None
+    created_at: dt.datetime
+    updated_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+
+
+class KeyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    scope: Literal["read", "write", "admin"]
+    label: str = Field("", max_length=200)
+
+
+class KeyOut(BaseModel):
+    id: int
+    prefix: str
+    scope: Literal["read", "write", "admin"]
+    label: str
+    created_at: dt.datetime
+    revoked: bool
+
+
+class KeyCreated(KeyOut):
+    key: str = Field(description="The key itself; shown only in this response.")
+
+
+class Health(BaseModel):
+    status: Literal["ok", "unavailable"]
+    database: str
+    store: str

@@ -1,0 +1,1 @@
+"""Persistence: SQLAlchemy models, sessions, queries and the content-addressed artefact store."""

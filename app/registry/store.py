@@ -1,0 +1,149 @@
+"""The content-addressed artefact store: `ArtefactStore` (interface) and `LocalArtefactStore`.
+
+A file's name is its sha256. Writes are atomic (temporary file in the store, fsync, rename, fsync
+of the folder), every read checks the digest, and a name that is not 64 lower-case hex digits is
+refused before any path is built, so no name can lead outside the store's folder. An object-storage
+backend only has to implement the five methods of `ArtefactStore`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import tempfile
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+_DIGEST = re.compile(r"^[0-9a-f]{64}$")
+CHUNK = 1 << 20
+
+
+class ArtefactError(Exception):
+    """Base class of the store's errors."""
+
+
+class InvalidDigest(ArtefactError, ValueError):
+    """A name that is not a sha256 hex digest."""
+
+
+class ArtefactNotFound(ArtefactError, KeyError):
+    """No artefact with that digest."""
+
+
+class ArtefactCorrupted(ArtefactError):
+    """The stored bytes no longer hash to their name."""
+
+
+@dataclass(frozen=True)
+class PutResult:
+    digest: str
+    size_bytes: int
+    created: bool  # False when an identical artefact was already stored
+
+
+def check_digest(digest: str) -> str:
+    if not isinstance(digest, str) or not _DIGEST.fullmatch(digest):
+        raise InvalidDigest(f"not a sha256 hex digest: {digest!r}")
+    return digest
+
+
+class ArtefactStore(ABC):
+    """Where weights and bundles live, addressed by sha256."""
+
+    @abstractmethod
+    def put(self, stream: BinaryIO, validate: Callable[[Path], None] | None = None) -> PutResult:
+        """Store a stream; `validate(path)` sees the complete bytes before they become visible and may raise."""
+
+    @abstractmethod
+    def get(self, digest: str) -> bytes:
+        """The artefact's bytes, after checking that they hash to `digest`."""
+
+    @abstractmethod
+    def exists(self, digest: str) -> bool: ...
+
+    @abstractmethod
+    def delete(self, digest: str) -> None:
+        """Remove an artefact (no error if it is absent)."""
+
+    @abstractmethod
+    def ping(self) -> None:
+        """Raise if the store cannot be written."""
+
+
+class LocalArtefactStore(ArtefactStore):
+    """Files under `root/objects/ab/abcdef...`; partial writes live in `root/tmp` until renamed."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root).resolve()
+        self.objects = self.root / "objects"
+        self.tmp = self.root / "tmp"
+        self.objects.mkdir(parents=True, exist_ok=True)
+        self.tmp.mkdir(parents=True, exist_ok=True)
+
+    def path(self, digest: str) -> Path:
+        check_digest(digest)
+        p = (self.objects / digest[:2] / digest).resolve()
+        if not p.is_relative_to(self.objects):  # unreachable with a hex name; kept as a second lock
+            raise InvalidDigest(f"{digest!r} leads outside the store")
+        return p
+
+    def put(self, stream: BinaryIO, validate: Callable[[Path], None] | None = None) -> PutResult:
+        h = hashlib.sha256()
+        size = 0
+        fd, tmp_name = tempfile.mkstemp(dir=self.tmp, prefix="put-")
+        tmp = Path(tmp_name)
+        try:
+            with os.fdopen(fd, "wb") as out:
+                while chunk := stream.read(CHUNK):
+                    h.update(chunk)
+                    size += len(chunk)
+                    out.write(chunk)
+                out.flush()
+                os.fsync(out.fileno())
+            if validate is not None:
+                validate(tmp)
+            digest = h.hexdigest()
+            final = self.path(digest)
+            if final.exists():
+                tmp.unlink()
+                return PutResult(digest, size, created=False)
+            final.parent.mkdir(exist_ok=True)
+            os.replace(tmp, final)
+            _fsync_dir(final.parent)
+            return PutResult(digest, size, created=True)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+    def get(self, digest: str) -> bytes:
+        p = self.path(digest)
+        try:
+            data = p.read_bytes()
+        except FileNotFoundError:
+            raise ArtefactNotFound(digest) from None
+        actual = hashlib.sha256(data).hexdigest()
+        if actual != digest:
+            raise ArtefactCorrupted(f"artefact {digest} is corrupted on disk (its bytes hash to {actual})")
+        return data
+
+    def exists(self, digest: str) -> bool:
+        return self.path(digest).is_file()
+
+    def delete(self, digest: str) -> None:
+        self.path(digest).unlink(missing_ok=True)
+
+    def ping(self) -> None:
+        if not (os.access(self.objects, os.W_OK) and os.access(self.tmp, os.W_OK)):
+            raise ArtefactError(f"store {self.root} is not writable")
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

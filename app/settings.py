@@ -1,0 +1,60 @@
+"""Service settings: one pydantic-settings class read from REFIT_* environment variables.
+
+The embedded default (SQLite under ./data, the store in ./models_store, no broker) and the
+production topology (PostgreSQL, Redis, a shared store volume) differ only in these values.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything the API, the CLI and (from step 5) the workers read from the environment."""
+
+    model_config = SettingsConfigDict(env_prefix="REFIT_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Field(Path("data"), description="Folder for the default SQLite database (REFIT_DATA_DIR).")
+    database_url: str = Field(
+        "",
+        description="SQLAlchemy URL (REFIT_DATABASE_URL). Empty: sqlite:///<data_dir>/refit.sqlite3. "
+        "postgresql:// URLs are run with psycopg 3.",
+    )
+    store_dir: Path = Field(Path("models_store"), description="Root of the content-addressed artefact store.")
+    broker_url: str = Field("", description="Celery broker URL; empty means the embedded broker of step 5.")
+    bootstrap_api_key: SecretStr | None = Field(
+        None, description="If set, an admin API key with this value exists after start (at least 16 characters)."
+    )
+    max_json_body_bytes: int = Field(1 << 20, ge=1024, description="Largest JSON request body in bytes (413 above).")
+    max_upload_bytes: int = Field(64 << 20, ge=1024, description="Largest multipart (agent upload) body in bytes.")
+    migrate_on_start: bool = Field(True, description="Run `alembic upgrade head` and the bootstrap key at start.")
+    cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS (none by default).")
+
+    @field_validator("bootstrap_api_key")
+    @classmethod
+    def _long_enough(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is not None and v.get_secret_value() == "":
+            return None
+        if v is not None and len(v.get_secret_value()) < 16:
+            raise ValueError("REFIT_BOOTSTRAP_API_KEY must be at least 16 characters")
+        return v
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        """The URL with the driver made explicit (psycopg 3 for PostgreSQL)."""
+        url = self.database_url or f"sqlite:///{self.data_dir / 'refit.sqlite3'}"
+        if url.startswith("postgres://"):
+            url = "postgresql://" + url[len("postgres://"):]
+        if url.startswith("postgresql://"):
+            url = "postgresql+psycopg://" + url[len("postgresql://"):]
+        return url
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """The process-wide settings (read once; tests build their own `Settings`)."""
+    return Settings()
