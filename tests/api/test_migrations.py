@@ -1,0 +1,54 @@
+"""Every Alembic migration up and down, on SQLite and on a real PostgreSQL, and no drift from the models."""
+
+from __future__ import annotations
+
+import pytest
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import create_engine, inspect
+
+from app.registry.migrate import alembic_config
+from app.registry.models import Base
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def empty_db_url(request, tmp_path):
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'm.sqlite3'}"
+    return request.getfixturevalue("postgres_server").create_database("refit_migrations")
+
+
+def _tables(url: str) -> set[str]:
+    engine = create_engine(url)
+    try:
+        return set(inspect(engine).get_table_names()) - {"alembic_version"}
+    finally:
+        engine.dispose()
+
+
+def test_each_migration_up_and_down(empty_db_url):
+    cfg = alembic_config(empty_db_url)
+    revisions = list(reversed(list(ScriptDirectory.from_config(cfg).walk_revisions())))
+    assert revisions, "no migrations found"
+    for rev in revisions:  # one step at a time, so that each upgrade() runs on its predecessor's schema
+        command.upgrade(cfg, rev.revision)
+    assert _tables(empty_db_url) == set(Base.metadata.tables)
+    for rev in reversed(revisions):
+        command.downgrade(cfg, rev.down_revision or "base")
+    assert _tables(empty_db_url) == set()
+    command.upgrade(cfg, "head")  # and up again after a full downgrade
+    assert _tables(empty_db_url) == set(Base.metadata.tables)
+
+
+def test_models_and_migrations_do_not_drift(empty_db_url):
+    command.upgrade(alembic_config(empty_db_url), "head")
+    engine = create_engine(empty_db_url)
+    try:
+        with engine.connect() as conn:
+            ctx = MigrationContext.configure(conn, opts={"compare_type": True, "compare_server_default": True})
+            diff = compare_metadata(ctx, Base.metadata)
+    finally:
+        engine.dispose()
+    assert diff == [], f"models differ from the migrations; write a migration for: {diff}"
