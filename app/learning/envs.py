@@ -29,3 +29,20 @@ def tuned_gains(assembly) -> Gains:
     from app.sim.tuner import tune_critical_gains
 
     return tune_critical_gains(assembly)
+
+
+def etcl_gains(group: str, label: int) -> Gains:
+    """The gains the env uses for a preset by default: `env.unwrapped.gains` when the env exposes
+    them, else ETCL from the group's tuned cuboid (Table 1's reference)."""
+    from app.control.etcl import reconfigure
+    from app.presets import preset, tuned_reference
+
+    assembly = preset(group, label).assembly
+    env = peg_in_hole(assembly.spec.model_dump(mode="json"), None)()
+    gains = getattr(env.unwrapped, "gains", None)
+    env.close()
+    if isinstance(gains, Gains):
+        return gains
+    if isinstance(gains, dict):
+        return Gains.from_dict(gains)
+    return reconfigure(assembly, [tuned_reference(group)]).gains

@@ -60,13 +60,9 @@ def _gains_dict(group: str, label: int, factor: float) -> dict | None:
     """The target's ETCL gains (as the env uses them) scaled by `factor`; None = the env's default (ETCL)."""
     if factor == 1.0:
         return None
-    from app.learning.envs import peg_in_hole
-    from app.presets import preset
+    from app.learning.envs import etcl_gains
 
-    env = peg_in_hole(preset(group, label).assembly.spec.model_dump(mode="json"), None)()
-    gains = env.unwrapped.gains
-    env.close()
-    return gains.scaled(factor).as_dict()
+    return etcl_gains(group, label).scaled(factor).as_dict()
 
 
 def _transfer_job(job: dict) -> dict:
@@ -314,9 +310,9 @@ def fig9(cfg: ExperimentConfig) -> dict:
 
     target, _, _ = _labels(cfg.group)
     obj = preset(cfg.group, target).assembly.spec.model_dump(mode="json")
-    base_env = peg_in_hole(obj, None)()
-    etcl = base_env.unwrapped.gains
-    base_env.close()
+    from app.learning.envs import etcl_gains
+
+    etcl = etcl_gains(cfg.group, target)
     controllers: dict[str, tuple[Gains, object]] = {
         "constant small (ETCL x0.5)": (etcl.scaled(0.5), None),
         "constant large (ETCL x2)": (etcl.scaled(2.0), None),
