@@ -21,7 +21,6 @@ from app.registry.db import Database
 from app.registry.store import LocalArtefactStore
 from app.settings import Settings, get_settings
 
-API_PREFIX = "/api/v1"
 log = logging.getLogger("refit.api")
 
 DESCRIPTION = """The Refit registry: assembly objects, source and reconfigured controllers, trained agents
@@ -54,7 +53,7 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
 
     install_error_handlers(app)
     for module in (objects, controllers, reconfigurations, keys, health):
-        app.include_router(module.router, prefix=API_PREFIX)
+        app.include_router(module.router)
 
     # Outermost first: metrics see every answer, including the limit's 413s.
     app.add_middleware(BodySizeLimit, json_limit=settings.max_json_body_bytes, upload_limit=settings.max_upload_bytes)

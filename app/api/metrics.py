@@ -26,9 +26,9 @@ class RegistryCollector(Collector):
 
     def collect(self) -> Iterator[GaugeMetricFamily]:
         with self.db.session() as s:
-            jobs = dict(s.execute(select(Job.state, func.count()).group_by(Job.state)).tuples())
+            jobs = {k: v for k, v in s.execute(select(Job.state, func.count()).group_by(Job.state))}
             n_obj = s.scalar(select(func.count()).select_from(AssemblyObjectRow)) or 0
-            n_ctrl = dict(s.execute(select(Controller.kind, func.count()).group_by(Controller.kind)).tuples())
+            n_ctrl = {k: v for k, v in s.execute(select(Controller.kind, func.count()).group_by(Controller.kind))}
         g = GaugeMetricFamily("refit_jobs", "Jobs by state.", labels=["state"])
         for st in JOB_STATES:
             g.add_metric([st], jobs.get(st, 0))

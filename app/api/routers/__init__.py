@@ -6,6 +6,9 @@ from typing import Any
 
 from app.api.errors import ErrorBody
 
+#: Every resource lives under this prefix (the dashboard of step 7 takes `/`).
+API_PREFIX = "/api/v1"
+
 _REASONS = {
     401: "No API key, or an unknown or revoked one.",
     403: "The key's scope is too small.",

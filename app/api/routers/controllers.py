@@ -22,13 +22,13 @@ from app.api.deps import IdempotencyDep, PageDep, ReadKey, SessionDep, StoreDep
 from app.api.errors import ApiError, field_error
 from app.api.idempotency import Idempotency, body_hash
 from app.api.pagination import paginate
-from app.api.routers import responses
+from app.api.routers import API_PREFIX, responses
 from app.api.schemas import ControllerCreate, ControllerOut, Page
 from app.control.geometry import FieldError, field_errors_from_pydantic
 from app.registry.models import Artefact, AssemblyObjectRow, Controller
 from app.registry.store import ArtefactCorrupted, ArtefactNotFound, ArtefactStore
 
-router = APIRouter(prefix="/controllers", tags=["controllers"])
+router = APIRouter(prefix=f"{API_PREFIX}/controllers", tags=["controllers"])
 SAFETENSORS = "application/vnd.safetensors"
 AGENT_PARTS = ("actor", "critic")
 
@@ -76,7 +76,7 @@ def _sizes(session: Session, rows: list[Controller]) -> dict[str, int]:
     digests = {d for r in rows for d in (r.actor_digest, r.critic_digest) if d}
     if not digests:
         return {}
-    return dict(session.execute(select(Artefact.digest, Artefact.size_bytes).where(Artefact.digest.in_(digests))).tuples())
+    return {d: n for d, n in session.execute(select(Artefact.digest, Artefact.size_bytes).where(Artefact.digest.in_(digests)))}
 
 
 def _check_safetensors(part: str) -> Any:

@@ -7,9 +7,10 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 
+from app.api.routers import API_PREFIX
 from app.api.schemas import Health
 
-router = APIRouter(tags=["service"])
+router = APIRouter(prefix=API_PREFIX, tags=["service"])
 
 
 @router.get("/health", response_model=Health, responses={503: {"model": Health, "description": "Database or store unreachable."}})

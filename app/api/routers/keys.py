@@ -9,12 +9,12 @@ from sqlalchemy import select
 from app.api.deps import AdminKey, PageDep, SessionDep
 from app.api.errors import ApiError
 from app.api.pagination import paginate
-from app.api.routers import responses
+from app.api.routers import API_PREFIX, responses
 from app.api.schemas import KeyCreate, KeyCreated, KeyOut, Page
 from app.registry.keys import create_key
 from app.registry.models import ApiKey
 
-router = APIRouter(prefix="/keys", tags=["keys"])
+router = APIRouter(prefix=f"{API_PREFIX}/keys", tags=["keys"])
 
 
 @router.post("", status_code=201, response_model=KeyCreated, responses=responses())

@@ -13,13 +13,13 @@ from app.api.deps import IdempotencyDep, PageDep, ReadKey, SessionDep, WriteKey
 from app.api.errors import ApiError, field_error
 from app.api.idempotency import body_hash
 from app.api.pagination import paginate
-from app.api.routers import responses
+from app.api.routers import API_PREFIX, responses
 from app.api.schemas import EtclOut, ObjectOut, Page
 from app.control.etcl import Gains, Reference, features, reconfigure
 from app.control.geometry import AssemblyObject, parse_assembly_object
 from app.registry.models import AssemblyObjectRow, Controller, Job
 
-router = APIRouter(prefix="/objects", tags=["objects"])
+router = APIRouter(prefix=f"{API_PREFIX}/objects", tags=["objects"])
 
 
 def object_out(row: AssemblyObjectRow) -> ObjectOut:

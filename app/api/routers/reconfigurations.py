@@ -14,11 +14,11 @@ from app.api.deps import DispatcherDep, IdempotencyDep, PageDep, ReadKey, Sessio
 from app.api.errors import ApiError, field_error
 from app.api.idempotency import body_hash
 from app.api.pagination import paginate
-from app.api.routers import responses
+from app.api.routers import API_PREFIX, responses
 from app.api.schemas import JobOut, Page, ReconfigurationCreate
 from app.registry.models import AssemblyObjectRow, Controller, Job
 
-router = APIRouter(prefix="/reconfigurations", tags=["reconfigurations"])
+router = APIRouter(prefix=f"{API_PREFIX}/reconfigurations", tags=["reconfigurations"])
 log = logging.getLogger("refit.api")
 
 
