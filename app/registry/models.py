@@ -98,6 +98,12 @@ class Job(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     heartbeat_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    lease_owner: Mapped[str | None] = mapped_column(
+        String(120), nullable=True, doc="Worker (host:pid:nonce) that holds the job, or 'parts' while per-source tasks run."
+    )
+    lease_expires_at: Mapped[dt.datetime | None] = mapped_column(
+        nullable=True, doc="The reaper re-queues a running job whose lease expired (its worker died)."
+    )
     idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
@@ -118,7 +124,9 @@ class Controller(Base):
     critic_digest: Mapped[str | None] = mapped_column(ForeignKey("artefacts.digest"), nullable=True)
     bundle_digest: Mapped[str | None] = mapped_column(ForeignKey("artefacts.digest"), nullable=True)
     metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    parent_job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True)
+    parent_job_id: Mapped[int | None] = mapped_column(
+        ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True, unique=True, doc="The job that made it: at most one controller per job."
+    )
     source_controller_ids: Mapped[list[Any]] = mapped_column(default=list, doc="Lineage: the sources it came from.")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
