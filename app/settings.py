@@ -33,6 +33,13 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(64 << 20, ge=1024, description="Largest multipart (agent upload) body in bytes.")
     migrate_on_start: bool = Field(True, description="Run `alembic upgrade head` and the bootstrap key at start.")
     cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS (none by default).")
+    job_lease_s: float = Field(
+        120.0, ge=5, description="A worker renews its claim on a job at least this often; the reaper re-queues it after."
+    )
+    reaper_interval_s: float = Field(15.0, ge=0.5, description="How often each worker looks for stale jobs.")
+    queued_redispatch_s: float = Field(
+        300.0, ge=5, description="A job still queued this long after its last update has its message sent again."
+    )
 
     @field_validator("bootstrap_api_key")
     @classmethod

@@ -1,0 +1,231 @@
+"""Build the deployable controller bundle (format `refit-controller-bundle`, version 1).
+
+One zip file:
+
+- `manifest.json`: format and version; the object (geometry contract) and its sha256; the gains;
+  action bounds and how a maps to K_eff; observation layout, units and normalisation; frames and
+  units; control period, feed, saturation and limits; reward coefficients; lineage (sources,
+  similarity weights, job); evaluation; library versions; the sha256 of every other file.
+- `policy.onnx`: raw observation (N, 12) in, revision factors (N, 6) out; normalisation and
+  clipping inside the graph.
+- `policy.safetensors`: the actor's weights (for retraining).
+- `ros2_controllers.yaml`: the gains as a ros2_control admittance-style parameter file with bounds.
+- `README.md`: what the controller is for and how to run it.
+
+Members carry a fixed timestamp and sorted order, so the same agent gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import io
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+from torch import nn
+
+from app.artefact.runtime import FORMAT, FORMAT_VERSION, MANIFEST, ONNX_INPUT, ONNX_OUTPUT, POLICY_ONNX, sha256
+from app.control.controller import DIMENSIONS, ControllerConfig, ObservationScale
+from app.learning.agent import load_agent
+
+ONNX_OPSET = 18
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+OBS_LAYOUT = ["x", "y", "z", "th_x", "th_y", "th_z", "F_x", "F_y", "F_z", "M_x", "M_y", "M_z"]
+OBS_UNITS = ["m", "m", "m", "rad", "rad", "rad", "N", "N", "N", "N m", "N m", "N m"]
+
+
+def observation_divisors(scale: ObservationScale, depth_m: float) -> np.ndarray:
+    """What `app.control.controller.observe` divides each raw observation component by."""
+    return np.array([scale.lateral_m] * 2 + [depth_m] + [scale.angle_rad] * 3 + [scale.force_n] * 3 + [scale.moment_nm] * 3)
+
+
+class PolicyGraph(nn.Module):
+    """raw observation -> normalise and clip -> actor -> clip to [-1, 1] (what goes into policy.onnx)."""
+
+    def __init__(self, actor: nn.Module, divisors: np.ndarray, clip: float):
+        super().__init__()
+        self.actor = actor
+        self.register_buffer("divisors", torch.as_tensor(divisors, dtype=torch.float32))
+        self.clip = float(clip)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        x = torch.clamp(observation / self.divisors, -self.clip, self.clip)
+        return torch.clamp(self.actor(x), -1.0, 1.0)
+
+
+def export_onnx(graph: PolicyGraph) -> bytes:
+    """ONNX bytes of the policy graph (torch.export-based exporter, dynamic batch)."""
+    import warnings
+
+    graph.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(
+            graph, (torch.zeros(2, 12),), dynamo=True, input_names=[ONNX_INPUT], output_names=[ONNX_OUTPUT],
+            dynamic_shapes=({0: torch.export.Dim("batch")},), opset_version=ONNX_OPSET, verbose=False,
+        )
+    return program.model_proto.SerializeToString()
+
+
+def _versions() -> dict[str, str]:
+    out = {}
+    for dist in ("refit-assembly", "torch", "onnx", "onnxruntime", "numpy", "mujoco"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def ros2_yaml(gains: dict[str, float], cfg: ControllerConfig) -> str:
+    """ros2_control admittance-style parameters: per axis the compliance K, its bounds, and the damping
+    D = T / K of the equivalent admittance (force -> velocity) for controllers that take damping."""
+    t = cfg.control_period_s
+    axes = list(DIMENSIONS)
+    params = {
+        "refit_mhcc_admittance": {
+            "ros__parameters": {
+                "control_period_s": t,
+                "feed_speed_m_per_s": cfg.feed_speed_m_per_s,
+                "reference_force_z_n": cfg.f_ref_z_n,
+                "axes": axes,
+                "admittance": {
+                    "selected_axes": [True] * 6,
+                    "compliance_per_period": [gains[a] for a in axes],
+                    "compliance_min": [0.0] * 6,
+                    "compliance_max": [2.0 * gains[a] for a in axes],
+                    "damping": [t / gains[a] for a in axes],
+                    "stiffness": [0.0] * 6,
+                    "units": {"compliance": "m/N (x, y, z), rad/(N m) (alpha, beta, gamma) per control period",
+                              "damping": "N s/m (x, y, z), N m s/rad (angles)"},
+                },
+                "max_increment_per_period": list(cfg.max_increment),
+            }
+        }
+    }
+    header = ("# Refit MHCC controller gains as ros2_control admittance-style parameters.\n"
+              "# The learned policy (policy.onnx) revises each compliance within [min, max] = [0, 2] x K at run time;\n"
+              "# without it these are the constant-gain (ETCL) controller.\n")
+    return header + yaml.safe_dump(params, sort_keys=False)
+
+
+def _readme(manifest: dict) -> str:
+    obj = manifest["object"]
+    ev = manifest.get("evaluation") or {}
+    lines = [
+        f"# Refit controller for `{obj['name']}`",
+        "",
+        "A force-guided peg-in-hole controller (model-hybrid compliance control): ETCL gains for this",
+        "cross-section, adapted at every control period by a policy transferred with WDPD.",
+        "",
+        "## Run it",
+        "```python",
+        "from app.artefact.runtime import Controller   # needs numpy and onnxruntime only",
+        "ctrl = Controller.load('controller.zip')      # refuses a changed or unknown bundle",
+        "dr = ctrl.step(pose, wrench)                  # every control period",
+        "```",
+        f"- control period {manifest['controller']['control_period_s'] * 1e3:.0f} ms; feed "
+        f"{manifest['controller']['feed_speed_m_per_s'] * 1e3:.1f} mm/s along -Z of the hole frame",
+        "- pose: TCP [x, y, z, th_x, th_y, th_z] in the hole frame (origin on the hole axis at its top face,",
+        "  Z out of the hole; intrinsic x-y-z Euler angles), metres and radians",
+        "- wrench: wrist sensor [F, M] in the sensor frame (N, N m), as the sensor reads it",
+        "- returns the TCP increment for this period (same frame and units), saturated per axis",
+        "",
+        "## The policy",
+        f"`policy.onnx`: input `{ONNX_INPUT}` float32 (N, 12) = {', '.join(OBS_LAYOUT)} (raw, SI units;",
+        f"normalisation and clipping are inside the graph); output `{ONNX_OUTPUT}` float32 (N, 6) = revision",
+        "factors a in [-1, 1] for x, y, z, alpha, beta, gamma; K_eff = (1 + a) * K.",
+        "",
+        "## Evaluation in simulation",
+        f"success rate {ev.get('success_rate', float('nan')):.0%} over {ev.get('starts', '?')} seeded starts, "
+        f"mean contact force {ev.get('mean_force_n', float('nan')):.2f} N",
+        "",
+        "Every file's sha256 is in manifest.json; `refit artefact verify` checks them.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def canonical_sha256(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def build_bundle(
+    agent_dir: str | Path,
+    out_path: str | Path,
+    *,
+    lineage: dict | None = None,
+    evaluation: dict | None = None,
+    controller: ControllerConfig | None = None,
+    observation_scale: ObservationScale | None = None,
+    env_config: dict | None = None,
+) -> dict:
+    """Write the bundle for a saved agent; returns its manifest.
+
+    Controller settings, observation scales and the environment's limits and reward coefficients
+    default to those of the simulation environment built for the agent's object and gains.
+    """
+    agent = load_agent(agent_dir)
+    record = agent.record
+    gains = record["gains"]
+    if controller is None or observation_scale is None or env_config is None:
+        from app.sim.env import specs_for
+
+        c, s, e = specs_for(record["object"], gains)
+        controller, observation_scale, env_config = controller or c, observation_scale or s, env_config or e
+    divisors = observation_divisors(observation_scale, controller.depth_m)
+    graph = PolicyGraph(agent.actor, divisors, observation_scale.clip)
+    files = {
+        POLICY_ONNX: export_onnx(graph),
+        "policy.safetensors": (Path(agent_dir) / "actor.safetensors").read_bytes(),
+        "ros2_controllers.yaml": ros2_yaml(gains, controller).encode(),
+    }
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "object": record["object"],
+        "object_sha256": canonical_sha256(record["object"]),
+        "gains": gains,
+        "gain_units": {"x": "m/N", "y": "m/N", "z": "m/N", "alpha": "rad/(N m)", "beta": "rad/(N m)", "gamma": "rad/(N m)"},
+        "action": {"names": list(DIMENSIONS), "low": [-1.0] * 6, "high": [1.0] * 6,
+                   "maps_to": "K_eff = (1 + a) * K, per dimension (eq. 12)"},
+        "observation": {"names": OBS_LAYOUT, "units": OBS_UNITS, "divide_by": divisors.tolist(),
+                        "clip": observation_scale.clip, "normalised_inside_onnx": True,
+                        "wrench": "gravity-compensated wrist reading, sensor frame, moments about the sensor origin"},
+        "frames": {
+            "hole": "origin on the hole axis at its top face, Z along the axis pointing out of the hole",
+            "tcp_pose": "[x, y, z] of the TCP in the hole frame and intrinsic x-y-z Euler angles",
+            "assembly": "{A}: on the peg axis at mid-insertion; the compliance law acts there (DO, DS)",
+            "units": "m, N, rad, s; geometry in mm",
+        },
+        "controller": controller.to_dict(),
+        "observation_scale": {k: v for k, v in observation_scale.to_dict().items()},
+        "environment": env_config,
+        "network": record.get("network"),
+        "policy": {"file": POLICY_ONNX, "input": {"name": ONNX_INPUT, "shape": ["N", 12], "dtype": "float32"},
+                   "output": {"name": ONNX_OUTPUT, "shape": ["N", 6], "dtype": "float32"}, "opset": ONNX_OPSET},
+        "lineage": lineage or {"method": record.get("method"), "sources": record.get("sources", [])},
+        "evaluation": evaluation if evaluation is not None else record.get("evaluation", {}),
+        "libraries": _versions(),
+    }
+    files["README.md"] = _readme(manifest).encode()
+    manifest["files"] = {name: sha256(data) for name, data in sorted(files.items())}
+    files[MANIFEST] = json.dumps(manifest, indent=2, sort_keys=True).encode()
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name in sorted(files):
+            info = zipfile.ZipInfo(name, date_time=ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, files[name])
+    tmp = out_path.with_suffix(out_path.suffix + ".tmp")
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(out_path)
+    return manifest

@@ -1,0 +1,148 @@
+"""Driving a job through its stages: `advance` (the next unfinished stages) and `similarity_part`.
+
+A Celery message carries only a job id (and a source id for a part). `advance` claims the job, runs
+every unfinished stage in order, and gives the job up when it must wait: for the similarity stage
+it sends one part message per source that has no result yet, marks the lease as held by `parts`,
+and returns; the part that completes the set sends `advance` again. Exceptions propagate to the
+transport (workers/tasks.py), which retries transient ones with backoff and fails the job, with the
+message, for the rest.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import traceback
+
+from sqlalchemy import select, update
+
+from app.pipeline import jobs, stages
+from app.pipeline.context import PipelineContext
+from app.registry.models import Job, utcnow
+
+log = logging.getLogger("refit.pipeline")
+PARTS = jobs.PARTS
+
+
+def _configure_torch(ctx: PipelineContext) -> None:
+    try:
+        import torch
+
+        torch.set_num_threads(ctx.torch_threads)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def advance(ctx: PipelineContext, job_id: int) -> str:
+    """Run the job's unfinished stages. Returns what happened: done, waiting, busy, cancelled, failed."""
+    job_row = jobs.claim(ctx.db, job_id, ctx.owner, ctx.lease_s)
+    if job_row is None:
+        return "busy"
+    _configure_torch(ctx)
+    try:
+        while True:
+            job = stages.view(ctx, job_id)
+            pending = [s for s in stages.stages_of(job) if stages.DONE_KEY[s] not in job.result]
+            if not pending:
+                jobs.finish(ctx.db, job_id, ctx.owner, "succeeded", stage="done", progress=1.0,
+                            message="succeeded")
+                return "done"
+            stage = pending[0]
+            jobs.heartbeat(ctx.db, job_id, ctx.owner, ctx.lease_s, stage=stage,
+                           progress=stages.progress(stage, 0.0), message=f"{stage}: started")
+            if stage == "similarity":
+                if _similarity(ctx, job):
+                    continue
+                return "waiting"
+            stages.STAGE_FUNCTIONS[stage](ctx, job)
+    except jobs.JobCancelled:
+        jobs.finish(ctx.db, job_id, ctx.owner, "cancelled", message="cancelled by the client")
+        return "cancelled"
+    except jobs.LeaseLost as exc:
+        log.warning("job %s: %s; leaving it to the new holder", job_id, exc)
+        return "busy"
+    except BaseException:
+        # The transport decides: retry a transient error, or fail the job with the message.
+        jobs.release(ctx.db, job_id, ctx.owner)
+        raise
+
+
+def fail(ctx: PipelineContext, job_id: int, message: str) -> None:
+    log.error("job %s failed: %s", job_id, message)
+    jobs.finish(ctx.db, job_id, None, "failed", error=message, message="failed")
+
+
+def _similarity(ctx: PipelineContext, job: stages.JobView) -> bool:
+    """Combine the parts if all are in (True); otherwise send the missing ones and wait (False)."""
+    ids = [int(i) for i in job.params["source_controller_ids"]]
+    parts = job.result.get("similarity_parts", {})
+    missing = [i for i in ids if str(i) not in parts]
+    if not missing:
+        stages._set(ctx, job.id, "similarity", stages.combine_similarity(job))
+        return True
+    with ctx.db.session() as s:
+        s.execute(update(Job).where(Job.id == job.id, Job.lease_owner == ctx.owner).values(
+            lease_owner=PARTS, lease_expires_at=utcnow() + dt.timedelta(seconds=ctx.lease_s),
+            message=f"similarity: evaluating {len(missing)} of {len(ids)} sources"))
+        s.commit()
+    for source_id in missing:
+        ctx.dispatch_part(job.id, source_id)
+    return False
+
+
+def similarity_part(ctx: PipelineContext, job_id: int, source_id: int) -> str:
+    """Algorithm 1 for one source; the part that completes the set hands the job back to `advance`."""
+    job = stages.view(ctx, job_id)
+    if str(source_id) in job.result.get("similarity_parts", {}) or "similarity" in job.result:
+        return "done-before"
+    with ctx.db.session() as s:
+        state = s.scalar(select(Job.state).where(Job.id == job_id))
+    if state in jobs.TERMINAL_STATES:
+        return "finished"
+    _configure_torch(ctx)
+    try:
+        jobs.heartbeat(ctx.db, job_id, None, ctx.lease_s)
+        part = stages.run_similarity_part(ctx, job, source_id)
+    except jobs.JobCancelled:
+        jobs.finish(ctx.db, job_id, None, "cancelled", message="cancelled by the client")
+        return "cancelled"
+
+    ids = [str(i) for i in job.params["source_controller_ids"]]
+    complete: list[bool] = []
+
+    def add(result: dict) -> None:
+        result.setdefault("similarity_parts", {})[str(source_id)] = part
+        have = result["similarity_parts"]
+        complete.append(all(i in have for i in ids))
+        done = sum(i in have for i in ids)
+        # keep the stage's progress moving as parts come in
+        result["live"] = {"similarity_done": done, "similarity_total": len(ids)}
+
+    jobs.update_result(ctx.db, job_id, add)
+    if complete and complete[-1]:
+        with ctx.db.session() as s:
+            s.execute(update(Job).where(Job.id == job_id, Job.lease_owner == PARTS).values(
+                lease_owner=None, lease_expires_at=None))
+            s.commit()
+        ctx.dispatch_advance(job_id)
+    else:
+        jobs.heartbeat(ctx.db, job_id, None, ctx.lease_s)
+    return "done"
+
+
+def reap(ctx: PipelineContext) -> list[int]:
+    """Re-queue jobs whose lease expired, and re-send jobs left queued too long (a lost message)."""
+    requeued = jobs.reap_stale(ctx.db, ctx.dispatch_advance)
+    cutoff = utcnow() - dt.timedelta(seconds=ctx.settings.queued_redispatch_s)
+    with ctx.db.session() as s:
+        stuck = list(s.scalars(select(Job.id).where(Job.state == "queued", Job.updated_at < cutoff)))
+        if stuck:
+            s.execute(update(Job).where(Job.id.in_(stuck)).values(updated_at=utcnow()))
+            s.commit()
+    for job_id in stuck:
+        ctx.dispatch_advance(job_id)
+    return requeued + stuck
+
+
+def format_exception(exc: BaseException) -> str:
+    return "".join(traceback.format_exception_only(type(exc), exc)).strip()

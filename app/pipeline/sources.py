@@ -1,0 +1,89 @@
+"""Reading the registry into the domain objects a stage works with (objects, gains, agents)."""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+from safetensors.torch import load as load_safetensors
+
+from app.control.etcl import Gains
+from app.control.geometry import Assembly, parse_assembly_object
+from app.registry.db import Database
+from app.registry.models import AssemblyObjectRow, Controller
+from app.registry.store import ArtefactStore
+
+
+class PipelineInputError(ValueError):
+    """The job refers to something that is missing or unusable; the job fails with this message."""
+
+
+@dataclass
+class SourceController:
+    id: int
+    name: str
+    assembly: Assembly
+    gains: Gains
+    actor_digest: str | None
+    critic_digest: str | None
+    network: dict | None
+
+
+def load_object(db: Database, object_id: int) -> Assembly:
+    with db.session() as s:
+        row = s.get(AssemblyObjectRow, object_id)
+        if row is None:
+            raise PipelineInputError(f"target_object_id: object {object_id} no longer exists")
+        return parse_assembly_object(row.geometry)
+
+
+def load_controller(db: Database, controller_id: int) -> SourceController:
+    with db.session() as s:
+        c = s.get(Controller, controller_id)
+        if c is None:
+            raise PipelineInputError(f"source_controller_ids: controller {controller_id} no longer exists")
+        obj = s.get(AssemblyObjectRow, c.object_id)
+        assert obj is not None  # RESTRICT foreign key
+        return SourceController(
+            id=c.id,
+            name=c.name or obj.name,
+            assembly=parse_assembly_object(obj.geometry),
+            gains=Gains.from_dict(c.gains),
+            actor_digest=c.actor_digest,
+            critic_digest=c.critic_digest,
+            network=(c.metrics or {}).get("network"),
+        )
+
+
+def infer_network(actor_state: dict) -> dict:
+    """The MLP layout from the actor's weight shapes (Linear layers at even indices of the Sequential)."""
+    weights = sorted((int(k.split(".")[0]), v.shape) for k, v in actor_state.items() if k.endswith(".weight"))
+    if not weights:
+        raise PipelineInputError("agent: the actor safetensors holds no Linear weights")
+    hidden = [shape[0] for _, shape in weights[:-1]]
+    return {"obs_dim": weights[0][1][1], "act_dim": weights[-1][1][0], "hidden": hidden, "activation": "relu"}
+
+
+def load_agent_from_store(store: ArtefactStore, src: SourceController):
+    """The source's trained agent as an `app.learning.agent.Agent` (weights read and digest-checked)."""
+    from app.learning.agent import Agent
+    from app.learning.networks import Actor, Critic, NetworkSpec
+
+    if not (src.actor_digest and src.critic_digest):
+        raise PipelineInputError(f"source_controller_ids: controller {src.id} ({src.name}) has no trained agent")
+    actor_state = load_safetensors(store.get(src.actor_digest))
+    critic_state = load_safetensors(store.get(src.critic_digest))
+    spec = NetworkSpec.from_dict(src.network or infer_network(actor_state))
+    actor, critic = Actor(spec), Critic(spec)
+    try:
+        actor.load_state_dict(actor_state)
+        critic.load_state_dict(critic_state)
+    except RuntimeError as exc:
+        raise PipelineInputError(f"agent of controller {src.id}: weights do not fit {spec.as_dict()['actor']}") from exc
+    actor.eval()
+    critic.eval()
+    return Agent(actor=actor, critic=critic, record={"object": src.assembly.to_dict(), "gains": src.gains.as_dict()})
+
+
+def read_bytes(store: ArtefactStore, digest: str) -> io.BytesIO:
+    return io.BytesIO(store.get(digest))

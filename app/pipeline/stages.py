@@ -1,0 +1,360 @@
+"""The reconfiguration pipeline's stages as plain functions.
+
+    etcl -> similarity (one part per source, in parallel) -> transfer -> evaluate -> package
+
+Each stage reads what earlier stages wrote into `job.result`, writes its own key, and is safe to run
+twice: a stage whose key is present is skipped, training resumes from its checkpoint in the job's
+folder, and packaging creates the controller only if the job has none (a unique constraint backs
+that up). A source-training job (`kind = train`) runs `train -> evaluate -> store_agent`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from app.control.etcl import Gains, Reference, reconfigure
+from app.pipeline import jobs
+from app.pipeline.context import PipelineContext
+from app.pipeline.sources import PipelineInputError, load_agent_from_store, load_controller, load_object
+from app.registry.models import Artefact, Controller, Job
+
+RECONFIGURE_STAGES = ("etcl", "similarity", "transfer", "evaluate", "package")
+TRAIN_STAGES = ("train", "evaluate", "store_agent")
+#: Fraction of the whole job at which each stage starts and ends (for the progress bar).
+SPANS = {
+    "etcl": (0.0, 0.02), "similarity": (0.02, 0.15), "transfer": (0.15, 0.85), "train": (0.0, 0.85),
+    "evaluate": (0.85, 0.97), "package": (0.97, 1.0), "store_agent": (0.97, 1.0),
+}
+NEEDS_SIMILARITY = ("wdpd", "most", "least")
+TEST_TRACE_POINTS = 400
+
+
+@dataclass
+class JobView:
+    """What a stage needs of the job row (read once, not held open)."""
+
+    id: int
+    kind: str
+    params: dict[str, Any]
+    result: dict[str, Any]
+    target_object_id: int | None
+
+
+def view(ctx: PipelineContext, job_id: int) -> JobView:
+    with ctx.db.session() as s:
+        job = s.get(Job, job_id)
+        if job is None:
+            raise jobs.LeaseLost(f"job {job_id} no longer exists")
+        return JobView(job.id, job.kind, dict(job.params or {}), dict(job.result or {}), job.target_object_id)
+
+
+def progress(stage: str, fraction: float) -> float:
+    lo, hi = SPANS[stage]
+    return float(lo + (hi - lo) * min(max(fraction, 0.0), 1.0))
+
+
+def _set(ctx: PipelineContext, job_id: int, key: str, value: Any) -> None:
+    jobs.update_result(ctx.db, job_id, lambda r: r.__setitem__(key, value))
+
+
+# ------------------------------------------------------------------------------------------ etcl
+
+
+def run_etcl(ctx: PipelineContext, job: JobView) -> None:
+    target = load_object(ctx.db, job.target_object_id)
+    sources = [load_controller(ctx.db, cid) for cid in job.params["source_controller_ids"]]
+    res = reconfigure(target, [Reference(s.assembly, s.gains) for s in sources], job.params.get("law", "theorem"))
+    out = res.as_dict()
+    for entry, src in zip(out["per_reference"], sources):
+        entry["controller_id"] = src.id
+    _set(ctx, job.id, "etcl", out)
+
+
+def job_gains(job: JobView) -> Gains:
+    return Gains.from_dict(job.result["etcl"]["gains"])
+
+
+# ------------------------------------------------------------------------------------ similarity
+
+
+def env_factory(job: JobView, assembly_dict: dict, gains: Gains):
+    from app.learning.envs import peg_in_hole
+
+    return peg_in_hole(assembly_dict, gains)
+
+
+def ddpg_config(job: JobView):
+    from app.learning.ddpg import DDPGConfig
+
+    episodes = int(job.params.get("episodes", 200))
+    default = DDPGConfig()
+    return DDPGConfig(episodes=episodes, seed=int(job.params.get("seed", 0)),
+                      warmup_episodes=min(default.warmup_episodes, max(1, episodes // 5)) if episodes > 1 else 0)
+
+
+def target_policy(job: JobView):
+    """The target's initial actor: the one DDPG starts from with this seed (the warm-up does not change it)."""
+    from app.learning.agent import Agent
+    from app.learning.ddpg import init_networks
+    from app.learning.networks import Critic
+
+    cfg = ddpg_config(job)
+    actor, _ = init_networks(cfg.network(), cfg.seed)
+    return Agent(actor=actor, critic=Critic(cfg.network())).act
+
+
+def run_similarity_part(ctx: PipelineContext, job: JobView, source_id: int) -> dict:
+    """Algorithm 1 for one source in the target domain (N, the source's and the target's graphs)."""
+    from app.learning.similarity import SimilarityConfig, evaluate_similarity
+
+    target = load_object(ctx.db, job.target_object_id)
+    src = load_controller(ctx.db, source_id)
+    agent = load_agent_from_store(ctx.store, src)
+    env_fn = env_factory(job, target.to_dict(), job_gains(job))
+    cfg = SimilarityConfig(seed=int(job.params.get("seed", 0)))
+
+    def on_progress(done: int, total: int) -> None:
+        jobs.heartbeat(ctx.db, job.id, None, ctx.lease_s)
+
+    res = evaluate_similarity(env_fn, [(src.name, agent.act)], target_policy(job), cfg, on_progress=on_progress)
+    return res.as_dict()
+
+
+def combine_similarity(job: JobView) -> dict:
+    """Stack the per-source parts (same seed, same starts, same target graph) and weight them (eq. 20)."""
+    from app.learning.similarity import similarity_weights
+
+    ids = job.params["source_controller_ids"]
+    parts = [job.result["similarity_parts"][str(i)] for i in ids]
+    first = parts[0]
+    combined = {
+        "sources": [p["sources"][0] for p in parts],
+        "source_controller_ids": ids,
+        "dimensions": first["dimensions"],
+        "n_step_reward": [p["n_step_reward"][0] for p in parts],
+        "graph_term": [p["graph_term"][0] for p in parts],
+        "similarity": [p["similarity"][0] for p in parts],
+        "graphs": {k: v for p in parts for k, v in p.get("graphs", {}).items()},
+        "settings": first.get("settings", {}),
+        "env_steps": int(sum(p.get("env_steps", 0) for p in parts)),
+        "wall_s": float(sum(p.get("wall_s", 0.0) for p in parts)),
+    }
+    norm = combined["settings"].get("weight_norm", "per_dimension")
+    combined["weights"] = similarity_weights(np.asarray(combined["similarity"]), norm).tolist()
+    return combined
+
+
+# -------------------------------------------------------------------------------------- training
+
+
+def _episode_callback(ctx: PipelineContext, job_id: int, stage: str) -> Callable:
+    t0 = time.monotonic()
+    first: list[int] = []
+
+    def on_episode(episode: int, n_episodes: int, episode_return: float, info: dict) -> bool:
+        if not first:
+            first.append(episode - 1)
+        done_here = episode - first[0]
+        eta = (time.monotonic() - t0) / max(done_here, 1) * (n_episodes - episode)
+        live = {"episode": episode, "episodes": n_episodes, "last_return": float(episode_return), "eta_s": float(eta)}
+        jobs.update_result(ctx.db, job_id, lambda r: r.__setitem__("live", live))
+        jobs.heartbeat(ctx.db, job_id, ctx.owner, ctx.lease_s, stage=stage,
+                       progress=progress(stage, episode / n_episodes),
+                       message=f"episode {episode}/{n_episodes}, return {episode_return:.1f}, about {eta:.0f} s left")
+        return True
+
+    return on_episode
+
+
+def run_transfer(ctx: PipelineContext, job: JobView) -> None:
+    """WDPD (or a baseline) from the source agents, resuming from the job's checkpoint."""
+    from app.learning.agent import save_agent
+    from app.learning.similarity import SimilarityResult
+    from app.learning.wdpd import TransferConfig, transfer
+
+    out = ctx.job_dir(job.id) / "agent"
+    target = load_object(ctx.db, job.target_object_id)
+    srcs = [load_controller(ctx.db, cid) for cid in job.params["source_controller_ids"]]
+    sources = [(s.name, load_agent_from_store(ctx.store, s)) for s in srcs]
+    method = job.params.get("method", "wdpd")
+    sim = job.result.get("similarity")
+    similarity = SimilarityResult.from_dict({k: v for k, v in sim.items() if k != "source_controller_ids"}) if sim else None
+    cfg = ddpg_config(job)
+    env_fn = env_factory(job, target.to_dict(), job_gains(job))
+    res = transfer(env_fn, sources, cfg, TransferConfig(method=method), similarity=similarity,
+                   on_episode=_episode_callback(ctx, job.id, "transfer"), checkpoint_dir=ctx.job_dir(job.id) / "checkpoint")
+    record = {
+        "method": method, "object": target.to_dict(), "gains": job_gains(job).as_dict(), "settings": cfg.as_dict(),
+        "sources": [n for n, _ in sources], "source_controller_ids": job.params["source_controller_ids"],
+        "weights": None if res.weights is None else res.weights.tolist(), "episode_returns": res.train.returns,
+        "job_id": job.id,
+    }
+    save_agent(out, res.train.actor, res.train.critic, record)
+    _set(ctx, job.id, "training", {
+        "method": method, "returns": res.train.returns, "warmup_episodes": cfg.warmup_episodes,
+        "episodes": cfg.episodes, "env_steps": res.train.env_steps, "updates": res.train.updates,
+        "resumed_from_episode": res.train.resumed_from, "train_wall_s": res.train.train_wall_s,
+    })
+
+
+def run_train(ctx: PipelineContext, job: JobView) -> None:
+    """DDPG for a source controller's own object, with its gains (kind = train)."""
+    from app.learning.agent import save_agent
+    from app.learning.ddpg import train
+
+    src = load_controller(ctx.db, job.params["controller_id"])
+    cfg = ddpg_config(job)
+    env_fn = env_factory(job, src.assembly.to_dict(), src.gains)
+    res = train(env_fn, cfg, on_episode=_episode_callback(ctx, job.id, "train"),
+                checkpoint_dir=ctx.job_dir(job.id) / "checkpoint")
+    save_agent(ctx.job_dir(job.id) / "agent", res.actor, res.critic,
+               {"method": "ddpg", "object": src.assembly.to_dict(), "gains": src.gains.as_dict(),
+                "settings": cfg.as_dict(), "episode_returns": res.returns, "job_id": job.id})
+    _set(ctx, job.id, "training", {"method": "ddpg", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
+                                   "episodes": cfg.episodes, "env_steps": res.env_steps, "updates": res.updates,
+                                   "resumed_from_episode": res.resumed_from, "train_wall_s": res.train_wall_s})
+
+
+# ------------------------------------------------------------------------------------ evaluation
+
+
+def _trace(env_fn, policy, seed: int) -> dict:
+    """One seeded test episode: force, moment and gains over time, and the TCP path (Fig. 9-10)."""
+    env = env_fn()
+    dt = float(getattr(getattr(env.unwrapped, "config", None), "control_period_s", 0.01))
+    obs, _ = env.reset(seed=seed)
+    rows, done, info = [], False, {}
+    while not done:
+        obs, _, term, trunc, info = env.step(np.asarray(policy(obs), np.float32))
+        rows.append((np.asarray(info.get("contact_wrench", np.zeros(6)), float),
+                     np.asarray(info.get("gains_effective", np.zeros(6)), float),
+                     np.asarray(info.get("tcp", np.zeros(6)), float)))
+        done = term or trunc
+    env.close()
+    keep = np.unique(np.linspace(0, len(rows) - 1, min(len(rows), TEST_TRACE_POINTS)).round().astype(int))
+    return {
+        "t_s": [float((i + 1) * dt) for i in keep],
+        "force_n": [rows[i][0][:3].tolist() for i in keep],
+        "moment_nm": [rows[i][0][3:].tolist() for i in keep],
+        "gains_effective": [rows[i][1].tolist() for i in keep],
+        "tcp_m": [rows[i][2][:3].tolist() for i in keep],
+        "steps": len(rows),
+        "success": bool(info.get("success", False)),
+    }
+
+
+def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
+    from app.learning.agent import load_agent
+    from app.learning.evaluation import evaluate_policy
+
+    agent = load_agent(ctx.job_dir(job.id) / "agent")
+    if job.kind == "train":
+        src = load_controller(ctx.db, job.params["controller_id"])
+        obj, gains = src.assembly.to_dict(), src.gains
+    else:
+        obj, gains = load_object(ctx.db, job.target_object_id).to_dict(), job_gains(job)
+    env_fn = env_factory(job, obj, gains)
+    starts = int(job.params.get("eval_starts", 100))
+
+    def on_start(k: int, n: int) -> None:
+        jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="evaluate", progress=progress("evaluate", k / n),
+                       message=f"evaluation start {k}/{n}")
+
+    evaluation = evaluate_policy(env_fn, agent.act, starts, on_start=on_start)
+    evaluation["constant_gain"] = evaluate_policy(env_fn, None, min(starts, 20))
+    _set(ctx, job.id, "evaluation", evaluation)
+    _set(ctx, job.id, "test_episode", _trace(env_fn, agent.act, seed=0))
+
+
+# ------------------------------------------------------------------------------------- packaging
+
+
+def _put_file(ctx: PipelineContext, session, path: Path, media_type: str) -> str:
+    with path.open("rb") as f:
+        put = ctx.store.put(f)
+    if session.get(Artefact, put.digest) is None:
+        session.add(Artefact(digest=put.digest, size_bytes=put.size_bytes, media_type=media_type))
+    return put.digest
+
+
+def run_package(ctx: PipelineContext, job: JobView) -> None:
+    """Build the deployable bundle, store it, and register the reconfigured controller (once)."""
+    from app.artefact.bundle import build_bundle
+
+    agent_dir = ctx.job_dir(job.id) / "agent"
+    bundle_path = ctx.job_dir(job.id) / "controller.zip"
+    lineage = {
+        "job_id": job.id,
+        "source_controller_ids": job.params["source_controller_ids"],
+        "sources": (job.result.get("similarity") or {}).get("sources") or [],
+        "similarity_weights": (job.result.get("similarity") or {}).get("weights"),
+        "method": job.params.get("method", "wdpd"),
+    }
+    build_bundle(agent_dir, bundle_path, lineage=lineage, evaluation=job.result.get("evaluation", {}))
+    with ctx.db.session() as s:
+        existing = s.query(Controller).filter_by(parent_job_id=job.id).one_or_none()
+        if existing is None:
+            actor = _put_file(ctx, s, agent_dir / "actor.safetensors", "application/vnd.safetensors")
+            critic = _put_file(ctx, s, agent_dir / "critic.safetensors", "application/vnd.safetensors")
+            bundle = _put_file(ctx, s, bundle_path, "application/zip")
+            s.flush()
+            name = json.loads((agent_dir / "agent.json").read_text())["object"]["name"]
+            existing = Controller(
+                object_id=job.target_object_id, kind="reconfigured", name=f"{name} ({lineage['method']}, job {job.id})",
+                gains=job.result["etcl"]["gains"], actor_digest=actor, critic_digest=critic, bundle_digest=bundle,
+                metrics={"evaluation": job.result.get("evaluation", {}),
+                         "network": json.loads((agent_dir / "agent.json").read_text())["network"]},
+                parent_job_id=job.id, source_controller_ids=list(job.params["source_controller_ids"]),
+            )
+            s.add(existing)
+            s.commit()
+        controller_id, bundle_digest = existing.id, existing.bundle_digest
+    size = bundle_path.stat().st_size
+    jobs.update_result(ctx.db, job.id, lambda r: r.update(
+        controller_id=controller_id, artefact={"sha256": bundle_digest, "size_bytes": size}))
+
+
+def run_store_agent(ctx: PipelineContext, job: JobView) -> None:
+    """Attach the trained agent to the source controller (kind = train)."""
+    agent_dir = ctx.job_dir(job.id) / "agent"
+    with ctx.db.session() as s:
+        c = s.get(Controller, job.params["controller_id"])
+        if c is None:
+            raise PipelineInputError(f"controller_id: controller {job.params['controller_id']} no longer exists")
+        c.actor_digest = _put_file(ctx, s, agent_dir / "actor.safetensors", "application/vnd.safetensors")
+        c.critic_digest = _put_file(ctx, s, agent_dir / "critic.safetensors", "application/vnd.safetensors")
+        s.flush()
+        c.metrics = {**(c.metrics or {}), "evaluation": job.result.get("evaluation", {}),
+                     "network": json.loads((agent_dir / "agent.json").read_text())["network"], "trained_by_job": job.id}
+        s.commit()
+    jobs.update_result(ctx.db, job.id, lambda r: r.update(controller_id=job.params["controller_id"]))
+
+
+STAGE_FUNCTIONS: dict[str, Callable[[PipelineContext, JobView], None]] = {
+    "etcl": run_etcl,
+    "transfer": run_transfer,
+    "train": run_train,
+    "evaluate": run_evaluate,
+    "package": run_package,
+    "store_agent": run_store_agent,
+}
+#: The result key whose presence marks a stage done.
+DONE_KEY = {"etcl": "etcl", "similarity": "similarity", "transfer": "training", "train": "training",
+            "evaluate": "test_episode", "package": "controller_id", "store_agent": "controller_id"}
+
+
+def stages_of(job: JobView) -> tuple[str, ...]:
+    if job.kind == "train":
+        return TRAIN_STAGES
+    if job.params.get("method", "wdpd") not in NEEDS_SIMILARITY:
+        return tuple(s for s in RECONFIGURE_STAGES if s != "similarity")
+    return RECONFIGURE_STAGES
+
+
+__all__ = ["PipelineInputError", "STAGE_FUNCTIONS", "DONE_KEY", "stages_of", "view", "progress"]
