@@ -20,6 +20,7 @@ from app.api.schemas import ControllerCreate
 from app.registry.db import Database
 from app.registry.store import LocalArtefactStore
 from app.settings import Settings, get_settings
+from app.web import mount_web
 
 log = logging.getLogger("refit.api")
 
@@ -54,6 +55,7 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
     install_error_handlers(app)
     for module in (objects, controllers, reconfigurations, keys, health):
         app.include_router(module.router)
+    mount_web(app)  # the dashboard (step 7): pages at /, assets at /static
 
     # Outermost first: metrics see every answer, including the limit's 413s.
     app.add_middleware(BodySizeLimit, json_limit=settings.max_json_body_bytes, upload_limit=settings.max_upload_bytes)

@@ -6,7 +6,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Header, Query, Request, Security
+from fastapi import Depends, Header, Path, Query, Request, Security
 from fastapi.security import APIKeyHeader
 from sqlalchemy.orm import Session
 
@@ -14,6 +14,7 @@ from app.api.dispatch import JobDispatcher
 from app.api.errors import ApiError
 from app.api.idempotency import Idempotency
 from app.api.pagination import DEFAULT_LIMIT, MAX_LIMIT
+from app.api.schemas import MAX_ID
 from app.registry.keys import find_key, scope_allows
 from app.registry.store import ArtefactStore
 from app.settings import Settings
@@ -106,3 +107,8 @@ def page_params(
 
 
 PageDep = Annotated[PageParams, Depends(page_params)]
+
+
+#: An id in a path or a query: 1 to 2^31 - 1 (the database's integer range).
+PathId = Annotated[int, Path(ge=1, le=MAX_ID)]
+QueryId = Annotated[int | None, Query(ge=1, le=MAX_ID)]

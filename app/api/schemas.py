@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Generic, Literal, TypeVar
+import math
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from app.control.geometry import AssemblyObject
 
 T = TypeVar("T")
+#: Ids are 32-bit on every backend (PostgreSQL INTEGER); larger numbers are refused as 422, not sent to the database.
+MAX_ID = 2**31 - 1
+DbId = Annotated[int, Field(ge=1, le=MAX_ID)]
 Positive = Field(gt=0, le=1e3, allow_inf_nan=False)
 
 
@@ -66,10 +70,22 @@ class ControllerCreate(BaseModel):
             "examples": [{"object_id": 1, "name": "cuboid-A1 tuned", "gains": GainsModel.model_config["json_schema_extra"]["examples"][0], "metrics": {}}]  # type: ignore[index]
         },
     )
-    object_id: int = Field(ge=1)
+    object_id: DbId
     name: str = Field("", max_length=200)
     gains: GainsModel
     metrics: dict[str, Any] = Field(default_factory=dict, description="Free-form evaluation figures.")
+
+    @field_validator("metrics")
+    @classmethod
+    def _finite(cls, v: dict[str, Any]) -> dict[str, Any]:
+        def walk(x: Any) -> None:
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ValueError("NaN and infinite numbers are not JSON")
+            for y in x.values() if isinstance(x, dict) else x if isinstance(x, list) else ():
+                walk(y)
+
+        walk(v)
+        return v
 
 
 class ArtefactRef(BaseModel):
@@ -119,8 +135,8 @@ class ReconfigurationCreate(BaseModel):
         extra="forbid",
         json_schema_extra={"examples": [{"target_object_id": 5, "source_controller_ids": [1, 2], "method": "wdpd", "episodes": 200, "seed": 0}]},
     )
-    target_object_id: int = Field(ge=1)
-    source_controller_ids: list[int] | None = Field(
+    target_object_id: DbId
+    source_controller_ids: list[DbId] | None = Field(
         None, min_length=1, max_length=64, description="Default: every source controller in the registry."
     )
     method: Literal["wdpd"] = Field("wdpd", description="Weighted dimensional policy distillation (the paper's method).")

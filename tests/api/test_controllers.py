@@ -60,10 +60,12 @@ def test_json_registration_and_filters(client, obj):
         ({"object_id": 1, "gains": {**GAINS, "x": -1}}, "gains.x"),
         ({"object_id": 1, "gains": {k: v for k, v in GAINS.items() if k != "gamma"}}, "gains.gamma"),
         ({"object_id": 1, "gains": GAINS, "colour": "red"}, "colour"),
+        ({"object_id": 1, "gains": GAINS, "metrics": {"success": float("nan")}}, "metrics"),
+        ({"object_id": 2**31, "gains": GAINS}, "object_id"),
     ],
 )
 def test_json_registration_errors_name_the_field(client, obj, body, field):
-    r = client.post("/api/v1/controllers", json=body)
+    r = client.post("/api/v1/controllers", content=json.dumps(body), headers={"content-type": "application/json"})  # NaN allowed through
     assert r.status_code == 422, r.text
     assert field in [e["field"] for e in r.json()["errors"]]
 

@@ -10,6 +10,7 @@ from app.api.errors import ErrorBody
 API_PREFIX = "/api/v1"
 
 _REASONS = {
+    400: "The body could not be decoded at all (e.g. not UTF-8).",
     401: "No API key, or an unknown or revoked one.",
     403: "The key's scope is too small.",
     404: "No such resource.",
@@ -24,6 +25,6 @@ _REASONS = {
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI entries for the given error statuses, plus the ones every authenticated route can give."""
     out: dict[int | str, dict[str, Any]] = {}
-    for code in sorted({401, 403, 422, 413, *codes}):
+    for code in sorted({400, 401, 403, 422, 413, *codes}):
         out[code] = {"model": ErrorBody, "description": _REASONS[code]}
     return out

@@ -17,8 +17,9 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.api.deps import IdempotencyDep, PageDep, ReadKey, SessionDep, StoreDep
+from app.api.deps import IdempotencyDep, PageDep, PathId, QueryId, ReadKey, SessionDep, StoreDep
 from app.api.errors import ApiError, field_error
 from app.api.idempotency import Idempotency, body_hash
 from app.api.pagination import paginate
@@ -34,6 +35,7 @@ AGENT_PARTS = ("actor", "critic")
 
 _MULTIPART_SCHEMA = {
     "type": "object",
+    "additionalProperties": False,
     "required": ["object_id", "gains"],
     "properties": {
         "object_id": {"type": "integer", "minimum": 1},
@@ -112,7 +114,12 @@ async def _parse(request: Request) -> tuple[ControllerCreate, dict[str, UploadFi
     errors: list[FieldError] = []
     files: dict[str, UploadFile] = {}
     if ctype.startswith("multipart/form-data"):
-        form = await request.form(max_files=2, max_fields=8)
+        try:
+            form = await request.form(max_files=2, max_fields=8)
+        except StarletteHTTPException as exc:  # a malformed or oversized multipart body
+            if exc.status_code != 400:
+                raise
+            raise field_error(422, "(body)", str(exc.detail)) from None
         data: dict[str, Any] = {}
         for key, value in form.multi_items():
             if key in AGENT_PARTS:
@@ -213,7 +220,7 @@ def list_controllers(
     session: SessionDep,
     _: ReadKey,
     page: PageDep,
-    object_id: Annotated[int | None, Query(description="Only controllers of this object.")] = None,
+    object_id: QueryId = None,
     kind: Annotated[Literal["source", "reconfigured"] | None, Query()] = None,
 ) -> Page[ControllerOut]:
     stmt = select(Controller)
@@ -234,7 +241,7 @@ def _get(session: Session, controller_id: int) -> Controller:
 
 
 @router.get("/{controller_id}", response_model=ControllerOut, responses=responses(404))
-def get_controller(controller_id: int, session: SessionDep, _: ReadKey) -> ControllerOut:
+def get_controller(controller_id: PathId, session: SessionDep, _: ReadKey) -> ControllerOut:
     row = _get(session, controller_id)
     return controller_out(row, _sizes(session, [row]))
 
@@ -255,7 +262,7 @@ _DOWNLOAD = {
 
 @router.get("/{controller_id}/agent", response_class=Response, responses=_DOWNLOAD)
 def download_agent(
-    controller_id: int,
+    controller_id: PathId,
     session: SessionDep,
     store: StoreDep,
     _: ReadKey,

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Response
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
-from app.api.deps import AdminKey, PageDep, SessionDep
+from app.api.deps import AdminKey, PageDep, PathId, SessionDep
 from app.api.errors import ApiError
 from app.api.pagination import paginate
 from app.api.routers import API_PREFIX, responses
@@ -32,7 +32,7 @@ def list_api_keys(session: SessionDep, _: AdminKey, page: PageDep) -> Page[KeyOu
 
 
 @router.delete("/{key_id}", status_code=204, responses=responses(404))
-def revoke_api_key(key_id: int, session: SessionDep, _: AdminKey) -> Response:
+def revoke_api_key(key_id: PathId, session: SessionDep, _: AdminKey) -> Response:
     row = session.get(ApiKey, key_id)
     if row is None:
         raise ApiError(404, f"no API key with id {key_id}")

@@ -2,24 +2,36 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import math
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Query, Response
 from fastapi.responses import JSONResponse
 from sqlalchemy import exists, select
 from sqlalchemy.exc import IntegrityError
 
-from app.api.deps import IdempotencyDep, PageDep, ReadKey, SessionDep, WriteKey
+from app.api.deps import IdempotencyDep, PageDep, PathId, ReadKey, SessionDep, WriteKey
 from app.api.errors import ApiError, field_error
 from app.api.idempotency import body_hash
 from app.api.pagination import paginate
 from app.api.routers import API_PREFIX, responses
-from app.api.schemas import EtclOut, ObjectOut, Page
+from app.api.schemas import DbId, EtclOut, ObjectOut, Page
 from app.control.etcl import Gains, Reference, features, reconfigure
 from app.control.geometry import AssemblyObject, parse_assembly_object
 from app.registry.models import AssemblyObjectRow, Controller, Job
 
 router = APIRouter(prefix=f"{API_PREFIX}/objects", tags=["objects"])
+
+
+def _non_finite(value: Any, path: str = "") -> str | None:
+    """The dotted path of the first NaN or infinite number in a features dict, or None."""
+    if isinstance(value, dict):
+        return next((b for k, v in value.items() if (b := _non_finite(v, f"{path}.{k}" if path else k))), None)
+    if isinstance(value, (list, tuple)):
+        return next((b for i, v in enumerate(value) if (b := _non_finite(v, f"{path}.{i}"))), None)
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"{path} = {value}"
+    return None
 
 
 def object_out(row: AssemblyObjectRow) -> ObjectOut:
@@ -44,7 +56,10 @@ def create_object(spec: Annotated[AssemblyObject, Body()], session: SessionDep, 
     if (replayed := idem.replay(session, h)) is not None:
         return replayed
     assembly = parse_assembly_object(spec)  # geometric checks; GeometryError -> 422
-    row = AssemblyObjectRow(name=spec.name, geometry=geometry, features=features(assembly))
+    feats = features(assembly)
+    if bad := _non_finite(feats):
+        raise field_error(422, "section", f"the outline gives non-finite features ({bad}); it is outside the model's numeric range")
+    row = AssemblyObjectRow(name=spec.name, geometry=geometry, features=feats)
     session.add(row)
     session.flush()
     body = object_out(row).model_dump(mode="json")
@@ -74,12 +89,12 @@ def list_objects(
 
 
 @router.get("/{object_id}", response_model=ObjectOut, responses=responses(404))
-def get_object(object_id: int, session: SessionDep, _: ReadKey) -> ObjectOut:
+def get_object(object_id: PathId, session: SessionDep, _: ReadKey) -> ObjectOut:
     return object_out(get_object_row(session, object_id))
 
 
 @router.delete("/{object_id}", status_code=204, responses=responses(404, 409))
-def delete_object(object_id: int, session: SessionDep, _: WriteKey) -> Response:
+def delete_object(object_id: PathId, session: SessionDep, _: WriteKey) -> Response:
     """Delete an object; 409 while a controller or an unfinished job uses it."""
     row = get_object_row(session, object_id)
     if session.scalar(select(exists().where(Controller.object_id == object_id))):
@@ -97,10 +112,10 @@ def delete_object(object_id: int, session: SessionDep, _: WriteKey) -> Response:
 
 @router.get("/{object_id}/etcl", response_model=EtclOut, responses=responses(404))
 def etcl_gains(
-    object_id: int,
+    object_id: PathId,
     session: SessionDep,
     _: ReadKey,
-    reference: Annotated[list[int], Query(min_length=1, max_length=16, description="Reference controller id (repeatable).")],
+    reference: Annotated[list[DbId], Query(min_length=1, max_length=16, description="Reference controller id (repeatable).")],
     law: Annotated[Literal["theorem", "paper"], Query(description="theorem (eq. 13) or paper (eq. 14).")] = "theorem",
 ) -> EtclOut:
     """ETCL gains for this object, predicted from each reference controller's object and gains."""

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from app.api.deps import DispatcherDep, IdempotencyDep, PageDep, ReadKey, SessionDep
+from app.api.deps import DispatcherDep, IdempotencyDep, PageDep, PathId, QueryId, ReadKey, SessionDep
 from app.api.errors import ApiError, field_error
 from app.api.idempotency import body_hash
 from app.api.pagination import paginate
@@ -75,7 +75,7 @@ def list_reconfigurations(
     _: ReadKey,
     page: PageDep,
     state: Annotated[Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()] = None,
-    target_object_id: Annotated[int | None, Query()] = None,
+    target_object_id: QueryId = None,
 ) -> Page[JobOut]:
     stmt = select(Job).where(Job.kind == "reconfigure")
     if state is not None:
@@ -87,7 +87,7 @@ def list_reconfigurations(
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=responses(404))
-def get_reconfiguration(job_id: int, session: SessionDep, _: ReadKey) -> JobOut:
+def get_reconfiguration(job_id: PathId, session: SessionDep, _: ReadKey) -> JobOut:
     job = session.get(Job, job_id)
     if job is None or job.kind != "reconfigure":
         raise ApiError(404, f"no reconfiguration with id {job_id}")

@@ -1,0 +1,76 @@
+"""Property-based fuzzing of the whole API from its live OpenAPI document (schemathesis).
+
+A dedicated server per backend (so that fuzzed writes do not meet the other tests' data), with an
+admin key so that every operation is reachable, with valid and with invalid data. Checks: no 5xx, documented status codes, content
+types and headers, and response bodies that conform to the schema. Revoking keys is left out: the
+fuzzer would revoke its own key and test nothing after that.
+"""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from hypothesis.errors import Unsatisfiable
+from schemathesis import GenerationMode
+from schemathesis.checks import (
+    content_type_conformance,
+    not_a_server_error,
+    response_headers_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
+
+from servers import BOOTSTRAP_KEY, TEST_LIMITS, start_api
+
+pytestmark = [pytest.mark.services, pytest.mark.slow]
+#: Examples per operation, generation mode (valid and invalid data) and backend.
+MAX_EXAMPLES = 12
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def fuzz_server(request, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp(f"fuzz-{request.param}")
+    if request.param == "sqlite":
+        url = f"sqlite:///{workdir / 'fuzz.sqlite3'}"
+    else:
+        url = request.getfixturevalue("postgres_server").create_database("refit_fuzz")
+    server = start_api(url, workdir, **TEST_LIMITS)
+    yield server
+    if server.process.poll() is not None:
+        pytest.fail(f"the server died during fuzzing:\n{server.log()}")
+    server.stop()
+    errors = [line for line in server.log().splitlines() if "Traceback" in line or "ERROR" in line]
+    assert not errors, f"the server logged errors while fuzzed:\n{server.log()[-4000:]}"
+
+
+CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance, response_schema_conformance]
+
+
+def test_api_conforms_to_its_schema(fuzz_server):
+    # schemathesis' own pytest integration (from_fixture) does not run under pytest 9, so each
+    # operation's hypothesis strategy is driven here; a failure names the operation and the case.
+    schema = schemathesis.openapi.from_url(f"{fuzz_server.base_url}/openapi.json")
+    schema = schema.exclude(method="DELETE", path="/api/v1/keys/{key_id}")
+    operations = [result.ok() for result in schema.get_all_operations()]
+    assert len(operations) >= 15
+    failures = []
+    cases = [(op, mode) for op in operations for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE)]
+    for op, mode in cases:
+
+        @given(case=op.as_strategy(generation_mode=mode))
+        @settings(max_examples=MAX_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        def run(case):
+            case.call_and_validate(base_url=fuzz_server.base_url, headers={"X-API-Key": BOOTSTRAP_KEY}, checks=CHECKS, timeout=30)
+
+        try:
+            run()
+        except Unsatisfiable:  # no invalid input exists for an operation without parameters (health, metrics)
+            assert mode is GenerationMode.NEGATIVE
+        except Exception as exc:  # collect every operation's failure, then report them together
+            failures.append(f"{op.method.upper()} {op.path} ({mode.value}): {exc}")
+    assert not failures, "\n\n".join(failures)
+    served = httpx.get(f"{fuzz_server.base_url}/api/v1/metrics").text
+    total = sum(float(line.rsplit(" ", 1)[1]) for line in served.splitlines() if line.startswith("refit_http_requests_total{"))
+    assert total >= 4 * len(cases), f"only {total} requests reached the server"
