@@ -152,15 +152,35 @@ def seed_build(
 
 
 @seed_app.command("load")
-def seed_load(root: Path = typer.Option(None, help="Registry directory (default models_store/seed).")) -> None:
-    """Verify the seed registry's manifest and hashes (the service step stores the agents)."""
+def seed_load(
+    root: Path = typer.Option(None, help="Registry directory (default models_store/seed)."),
+    verify_only: bool = typer.Option(False, "--verify-only", help="Check the manifest and hashes; register nothing."),
+) -> None:
+    """Verify the seed registry and register its objects and source controllers in the configured
+    registry (REFIT_DATABASE_URL, REFIT_STORE_DIR). Running it twice changes nothing."""
     from app.learning.seed_registry import DEFAULT_ROOT, load_seed
 
     try:
-        manifest = load_seed(root or DEFAULT_ROOT)
+        if verify_only:
+            manifest = load_seed(root or DEFAULT_ROOT)
+            print_json([{k: e[k] for k in ("group", "label", "name", "dir", "metrics")} for e in manifest["agents"]])
+            return
+        from app.registry.db import Database
+        from app.registry.migrate import upgrade
+        from app.registry.seed import register_seed
+        from app.registry.store import LocalArtefactStore
+        from app.settings import get_settings
+
+        settings = get_settings()
+        upgrade(settings.sqlalchemy_url)
+        db = Database(settings.sqlalchemy_url)
+        try:
+            counts = register_seed(db, LocalArtefactStore(settings.store_dir), root or DEFAULT_ROOT)
+        finally:
+            db.dispose()
     except ValueError as exc:
         fail(str(exc))
-    print_json([{k: e[k] for k in ("group", "label", "name", "dir", "metrics")} for e in manifest["agents"]])
+    print_json(counts)
 
 
 def _experiment(name: str):
