@@ -52,7 +52,8 @@ class PostgresServer:
     _as_user: list[str] = field(default_factory=list)
 
     @classmethod
-    def start(cls) -> "PostgresServer":
+    def start(cls, durable: bool = False) -> "PostgresServer":
+        """`durable=False` (tests) turns fsync off; benchmarks keep PostgreSQL's durable defaults."""
         root = Path(tempfile.mkdtemp(prefix="refit-pg-"))
         as_user: list[str] = []
         if os.geteuid() == 0:
@@ -63,7 +64,9 @@ class PostgresServer:
         env = {**os.environ, "LC_ALL": "C"}
         subprocess.run([*as_user, _pg_bin("initdb"), "-D", str(datadir), "-U", "postgres", "-A", "trust", "-E", "UTF8"],
                        check=True, capture_output=True, env=env)
-        opts = f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off -c full_page_writes=off"
+        opts = f"-p {port} -k {root} -c listen_addresses=127.0.0.1"
+        if not durable:
+            opts += " -c fsync=off -c synchronous_commit=off -c full_page_writes=off"
         subprocess.run([*as_user, _pg_bin("pg_ctl"), "-D", str(datadir), "-o", opts, "-l", str(root / "log"), "-w", "start"],
                        check=True, capture_output=True, env=env)
         return cls(port=port, datadir=datadir, _as_user=as_user)
@@ -111,8 +114,11 @@ class ApiServer:
             self.process.wait()
 
 
-def start_api(database_url: str, workdir: Path, **env_extra: str) -> ApiServer:
-    """Start `refit serve` against `database_url` with a fresh store under `workdir`; wait for /health."""
+def start_api(database_url: str, workdir: Path, *, worker: bool = False, **env_extra: str) -> ApiServer:
+    """Start `refit serve` against `database_url` with a fresh store under `workdir`; wait for /health.
+
+    `worker=True` lets `refit serve` start its embedded worker (only when REFIT_BROKER_URL is empty).
+    """
     port = free_port()
     store = workdir / "store"
     log_path = workdir / "server.log"
@@ -124,7 +130,8 @@ def start_api(database_url: str, workdir: Path, **env_extra: str) -> ApiServer:
         "REFIT_BOOTSTRAP_API_KEY": BOOTSTRAP_KEY,
         **env_extra,
     }
-    cmd = [sys.executable, "-c", "from app.cli import main; main()", "serve", "--port", str(port), "--log-level", "warning"]
+    cmd = [sys.executable, "-c", "from app.cli import main; main()", "serve", "--port", str(port), "--log-level", "warning",
+           "--worker" if worker else "--no-worker"]
     logf = open(log_path, "wb")
     proc = subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT, cwd=Path(__file__).resolve().parents[1])
     server = ApiServer(f"http://127.0.0.1:{port}", database_url, store, proc, log_path)
@@ -154,14 +161,17 @@ def postgres_server() -> Iterator[PostgresServer]:
 TEST_LIMITS = {"REFIT_MAX_JSON_BODY_BYTES": str(256 * 1024), "REFIT_MAX_UPLOAD_BYTES": str(2 * 1024 * 1024)}
 
 
+def database_for(request: pytest.FixtureRequest, workdir: Path, name: str) -> str:
+    """A fresh database for a fixture parametrized with "sqlite" / "postgresql"."""
+    if request.param == "sqlite":
+        return f"sqlite:///{workdir / (name + '.sqlite3')}"
+    return request.getfixturevalue("postgres_server").create_database(name)
+
+
 @pytest.fixture(scope="session", params=["sqlite", "postgresql"])
 def api_server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiServer]:
     """The API under uvicorn on SQLite and on PostgreSQL (each test using it runs on both)."""
     workdir = tmp_path_factory.mktemp(f"api-{request.param}")
-    if request.param == "sqlite":
-        url = f"sqlite:///{workdir / 'refit.sqlite3'}"
-    else:
-        url = request.getfixturevalue("postgres_server").create_database("refit_api")
-    server = start_api(url, workdir, **TEST_LIMITS)
+    server = start_api(database_for(request, workdir, "refit_api"), workdir, **TEST_LIMITS)
     yield server
     server.stop()

@@ -139,10 +139,15 @@ class ReconfigurationCreate(BaseModel):
     source_controller_ids: list[DbId] | None = Field(
         None, min_length=1, max_length=64, description="Default: every source controller in the registry."
     )
-    method: Literal["wdpd"] = Field("wdpd", description="Weighted dimensional policy distillation (the paper's method).")
+    method: Literal["wdpd", "equal", "most", "least", "direct"] = Field(
+        "wdpd",
+        description="wdpd: weighted dimensional policy distillation (the paper's method); the baselines of the "
+        "paper's Fig. 8: equal weights, only the most / least similar source, direct training (no transfer).",
+    )
     law: Literal["theorem", "paper"] = Field("theorem", description="The ETCL law for the gains.")
     episodes: int = Field(200, ge=1, le=100_000)
     seed: int = Field(0, ge=0, le=2**31 - 1)
+    eval_starts: int = Field(100, ge=1, le=1000, description="Seeded starts of the final evaluation in simulation.")
 
 
 class JobOut(BaseModel):

@@ -16,8 +16,15 @@ def serve(
     host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="TCP port.")] = 8000,
     log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "info",
+    worker: Annotated[
+        bool, typer.Option(help="With the embedded broker (REFIT_BROKER_URL empty), also start one worker process.")
+    ] = True,
 ) -> None:
-    """Start the REST API (migrations run first; REFIT_* variables configure it)."""
+    """Start the REST API (migrations run first; REFIT_* variables configure it).
+
+    Jobs go to the Celery workers of REFIT_BROKER_URL; with it empty, to the embedded filesystem broker
+    and the one worker process this command starts beside the API.
+    """
     import uvicorn
 
     from app.api import create_app
@@ -27,7 +34,22 @@ def serve(
         settings = get_settings()
     except Exception as exc:  # pydantic ValidationError on a bad REFIT_* value
         fail(f"settings: {exc}")
-    uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level)
+    from workers.tasks import CeleryDispatcher
+
+    child = None
+    if worker and not settings.broker_url:
+        from app.cli.worker_cmds import spawn_worker
+
+        child = spawn_worker()
+    try:
+        uvicorn.run(create_app(settings, dispatcher=CeleryDispatcher()), host=host, port=port, log_level=log_level)
+    finally:
+        if child is not None:
+            child.terminate()
+            try:
+                child.wait(15)
+            except Exception:  # noqa: BLE001
+                child.kill()
 
 
 @keys_app.command("create")
