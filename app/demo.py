@@ -1,15 +1,179 @@
-"""`make demo`: the main job end to end on the embedded default.
+"""`make demo`: the main job end to end on the embedded default (SQLite, the filesystem broker, the
+local artefact store; no Redis, no PostgreSQL).
 
-Until the pipeline lands this prints the ETCL table for the paper's objects (step 1).
+1. starts `refit serve` (the API and one embedded worker process) on a free loopback port;
+2. loads the shipped seed registry (objects and source controllers with trained agents);
+3. submits the paper's group A target (label 5, the pentagonal prism) through the REST API, to be
+   reconfigured from the group's four other objects with ETCL and WDPD;
+4. follows the job's server-sent events with a progress bar;
+5. prints the gains, the similarity weights, the evaluation, and where the bundle is.
+
+Everything lives under data/demo/ (wiped at the start, so each run is a fresh registry).
 """
 
 from __future__ import annotations
 
-from app.cli import app
+import hashlib
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_DIR = ROOT / "data" / "demo"
+API_KEY = "demo-admin-key-please-change-0123456789"
+GROUP, TARGET_LABEL = "A", 5
+EPISODES = int(os.environ.get("REFIT_DEMO_EPISODES", "120"))
+console = Console(width=None if sys.stdout.isatty() else 120)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def demo_env() -> dict[str, str]:
+    return {
+        **os.environ,
+        "REFIT_DATA_DIR": str(DEMO_DIR),
+        "REFIT_DATABASE_URL": f"sqlite:///{DEMO_DIR / 'refit.sqlite3'}",
+        "REFIT_STORE_DIR": str(DEMO_DIR / "store"),
+        "REFIT_BROKER_URL": "",
+        "REFIT_BOOTSTRAP_API_KEY": API_KEY,
+        "OMP_NUM_THREADS": "1",
+    }
+
+
+def start_server(env: dict[str, str]) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    log = open(DEMO_DIR / "server.log", "ab")
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--log-level", "warning"],
+                            env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"the server exited ({proc.returncode}); see {DEMO_DIR / 'server.log'}")
+        try:
+            if httpx.get(f"{base}/api/v1/health", timeout=2).status_code == 200:
+                return proc, base
+        except httpx.TransportError:
+            pass
+        time.sleep(0.3)
+    proc.terminate()
+    raise SystemExit("the server did not become healthy in 90 s")
+
+
+def follow(client: httpx.Client, job_id: int) -> dict:
+    """Read the job's server-sent events and draw the progress until the job is finished."""
+    job: dict = {}
+    columns = (TextColumn("[bold]{task.fields[stage]:<10}"), BarColumn(), TaskProgressColumn(),
+               TextColumn("{task.fields[note]}"), TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn())
+    with Progress(*columns, console=console) as bar:
+        task = bar.add_task("job", total=1.0, stage="queued", note="")
+        while True:
+            try:
+                with client.stream("GET", f"/api/v1/reconfigurations/{job_id}/events", timeout=None) as resp:
+                    resp.raise_for_status()
+                    for line in resp.iter_lines():
+                        if not line.startswith("data: "):
+                            continue
+                        job = json.loads(line[6:])
+                        live = (job.get("result") or {}).get("live") or {}
+                        note = f"episode {live['episode']}/{live['episodes']}, return {live['last_return']:.1f}" \
+                            if "episode" in live else (job.get("message") or "")
+                        bar.update(task, completed=job["progress"], stage=job.get("stage") or job["state"], note=note)
+                if job.get("state") in ("succeeded", "failed", "cancelled"):
+                    return job
+            except httpx.TransportError:
+                time.sleep(1)
+
+
+def report(client: httpx.Client, job: dict, base: str) -> None:
+    result = job["result"] or {}
+    if job["state"] != "succeeded":
+        console.print(f"[red]job {job['id']} {job['state']}[/]: {job.get('error')}")
+        raise SystemExit(1)
+    etcl = result["etcl"]
+    t = Table(title=f"ETCL gains for the target ({etcl['law']} law), from each source")
+    t.add_column("dim")
+    t.add_column("gain", justify="right")
+    for ref in etcl["per_reference"]:
+        t.add_column(ref["reference"], justify="right")
+    for d, v in etcl["gains"].items():
+        t.add_row(d, f"{v:.3g}", *[f"{r['gains'][d]:.3g}" for r in etcl["per_reference"]])
+    console.print(t)
+    sim = result.get("similarity")
+    if sim:
+        w = Table(title="similarity weights W (sources x action dimensions)")
+        w.add_column("source")
+        for d in sim["dimensions"]:
+            w.add_column(d, justify="right")
+        for name, row in zip(sim["sources"], sim["weights"]):
+            w.add_row(name, *[f"{v:.2f}" for v in row])
+        console.print(w)
+    ev = result["evaluation"]
+    const = ev.get("constant_gain", {})
+    console.print(f"evaluation over {ev['starts']} seeded starts: success {ev['success_rate']:.0%}, "
+                  f"mean force {ev['mean_force_n']:.2f} N, peak {ev['peak_force_n']:.2f} N, return {ev['mean_return']:.1f}"
+                  + (f"  (constant ETCL gains: success {const['success_rate']:.0%}, mean force {const['mean_force_n']:.2f} N)"
+                     if const else ""))
+    cid = result["controller_id"]
+    r = client.get(f"/api/v1/controllers/{cid}/artefact")
+    r.raise_for_status()
+    bundle = DEMO_DIR / f"controller-{cid}.zip"
+    bundle.write_bytes(r.content)
+    digest = hashlib.sha256(r.content).hexdigest()
+    assert digest == result["artefact"]["sha256"] == r.headers["ETag"].strip('"'), "bundle digest mismatch"
+    console.print(f"reconfigured controller {cid}: bundle {bundle.relative_to(ROOT)} ({len(r.content)} bytes, sha256 {digest[:16]}...)")
+    console.print(f"run it without the service: refit artefact run {bundle.relative_to(ROOT)} --episodes 10")
+    console.print(f"dashboard: {base}/ (API key {API_KEY}) while the server runs; it stops when the demo ends")
 
 
 def main() -> None:
-    app(["presets", "table", "--law", "paper"], standalone_mode=False)
+    from app.presets import preset
+
+    t0 = time.monotonic()
+    shutil.rmtree(DEMO_DIR, ignore_errors=True)
+    DEMO_DIR.mkdir(parents=True)
+    env = demo_env()
+    proc, base = start_server(env)
+    try:
+        load = subprocess.run([sys.executable, "-m", "app.cli", "seed", "load"], env=env, cwd=ROOT,
+                              capture_output=True, text=True)
+        if load.returncode != 0:
+            raise SystemExit(f"seed load failed:\n{load.stderr}")
+        console.print(f"seed registry loaded: {load.stdout.strip()}")
+        with httpx.Client(base_url=base, headers={"X-API-Key": API_KEY}, timeout=60) as client:
+            target = preset(GROUP, TARGET_LABEL).assembly.to_dict()
+            obj = client.post("/api/v1/objects", json=target).raise_for_status().json()
+            sources = [c for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
+                       if c["name"].startswith(f"{GROUP}") and c["agent"]]
+            console.print(f"target {obj['name']} (object {obj['id']}); sources: {', '.join(c['name'] for c in sources)}")
+            body = {"target_object_id": obj["id"], "source_controller_ids": [c["id"] for c in sources],
+                    "method": "wdpd", "episodes": EPISODES, "seed": 0, "eval_starts": 100}
+            job = client.post("/api/v1/reconfigurations", json=body,
+                              headers={"Idempotency-Key": "demo-A5"}).raise_for_status().json()
+            console.print(f"job {job['id']} queued")
+            job = follow(client, job["id"])
+            report(client, job, base)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    console.print(f"demo took {time.monotonic() - t0:.0f} s")
 
 
 if __name__ == "__main__":
