@@ -1,0 +1,107 @@
+"""Job claims, leases, heartbeats, cancellation and the reaper, on a real SQLite and PostgreSQL database."""
+
+from __future__ import annotations
+
+import datetime as dt
+import time
+
+import pytest
+
+from app.pipeline import jobs
+from app.registry.db import Database
+from app.registry.migrate import upgrade
+from app.registry.models import Job, utcnow
+from servers import database_for, postgres_server  # noqa: F401
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db(request, tmp_path):
+    url = database_for(request, tmp_path, "jobs_test")
+    upgrade(url)
+    database = Database(url)
+    yield database
+    database.dispose()
+
+
+def new_job(db: Database, **kw) -> int:
+    with db.session() as s:
+        job = Job(kind="reconfigure", state="queued", params={}, **kw)
+        s.add(job)
+        s.commit()
+        return job.id
+
+
+def test_one_claim_wins(db):
+    job_id = new_job(db)
+    assert jobs.claim(db, job_id, "w1", 60) is not None
+    assert jobs.claim(db, job_id, "w2", 60) is None  # a second delivery cannot run it too
+    assert jobs.claim(db, job_id, "w1", 60) is not None  # the holder may claim again (a retry)
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        assert (job.state, job.lease_owner, job.attempts) == ("running", "w1", 2)
+        assert job.started_at is not None
+
+
+def test_expired_lease_is_reaped_and_claimable(db):
+    job_id = new_job(db)
+    jobs.claim(db, job_id, "dead-worker", 0.2)
+    time.sleep(0.4)
+    requeued: list[int] = []
+    assert jobs.reap_stale(db, requeued.append) == [job_id] == requeued
+    with db.session() as s:
+        assert s.get(Job, job_id).state == "queued"
+    assert jobs.claim(db, job_id, "w2", 60) is not None
+
+
+def test_live_lease_is_not_reaped(db):
+    job_id = new_job(db)
+    jobs.claim(db, job_id, "w1", 60)
+    assert jobs.reap_stale(db, lambda _: None) == []
+
+
+def test_heartbeat_renews_and_reports_cancel(db):
+    job_id = new_job(db)
+    jobs.claim(db, job_id, "w1", 1)
+    jobs.heartbeat(db, job_id, "w1", 60, stage="transfer", progress=0.5)
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        assert job.stage == "transfer" and job.progress == 0.5
+        assert job.lease_expires_at > utcnow() + dt.timedelta(seconds=30)
+        job.cancel_requested = True
+        s.commit()
+    with pytest.raises(jobs.JobCancelled):
+        jobs.heartbeat(db, job_id, "w1", 60)
+
+
+def test_heartbeat_of_a_lost_lease_raises(db):
+    job_id = new_job(db)
+    jobs.claim(db, job_id, "w1", 0.1)
+    time.sleep(0.3)
+    jobs.reap_stale(db, lambda _: None)
+    jobs.claim(db, job_id, "w2", 60)
+    with pytest.raises(jobs.LeaseLost):
+        jobs.heartbeat(db, job_id, "w1", 60)
+
+
+def test_parts_heartbeats_keep_the_lease(db):
+    job_id = new_job(db)
+    jobs.claim(db, job_id, "w1", 60)
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        job.lease_owner, job.lease_expires_at = jobs.PARTS, utcnow() + dt.timedelta(seconds=0.2)
+        s.commit()
+    jobs.heartbeat(db, job_id, None, 60)  # a similarity part working on the job
+    time.sleep(0.3)
+    assert jobs.reap_stale(db, lambda _: None) == []
+
+
+def test_update_result_merges_and_finish_is_final(db):
+    job_id = new_job(db)
+    jobs.update_result(db, job_id, lambda r: r.update(a=1))
+    jobs.update_result(db, job_id, lambda r: r.update(b=2))
+    jobs.finish(db, job_id, None, "succeeded")
+    jobs.finish(db, job_id, None, "failed", error="late")  # a finished job stays as it is
+    with db.session() as s:
+        job = s.get(Job, job_id)
+        assert job.result == {"a": 1, "b": 2} and job.state == "succeeded" and job.error is None
+    assert jobs.claim(db, job_id, "w1", 60) is None
