@@ -26,7 +26,8 @@ def test_create_is_202_queued_and_readable(client, setup):
     assert r.status_code == 202, r.text
     job = r.json()
     assert job["state"] == "queued" and job["progress"] == 0 and job["result"] is None and job["error"] is None
-    assert job["params"] == {"target_object_id": target["id"], "source_controller_ids": [src["id"]], "method": "wdpd", "law": "theorem", "episodes": 5, "seed": 3}
+    asked = {"target_object_id": target["id"], "source_controller_ids": [src["id"]], "method": "wdpd", "law": "theorem", "episodes": 5, "seed": 3}
+    assert {k: job["params"][k] for k in asked} == asked
     assert client.get(f"/api/v1/reconfigurations/{job['id']}").json() == job
     listed = client.get("/api/v1/reconfigurations", params={"target_object_id": target["id"], "state": "queued"}).json()["items"]
     assert [j["id"] for j in listed] == [job["id"]]

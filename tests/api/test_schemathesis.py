@@ -22,7 +22,7 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
-from servers import BOOTSTRAP_KEY, TEST_LIMITS, start_api
+from servers import BOOTSTRAP_KEY, TEST_LIMITS, database_for, start_api
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 #: Examples per operation, generation mode (valid and invalid data) and backend.
@@ -32,11 +32,7 @@ MAX_EXAMPLES = 12
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
 def fuzz_server(request, tmp_path_factory):
     workdir = tmp_path_factory.mktemp(f"fuzz-{request.param}")
-    if request.param == "sqlite":
-        url = f"sqlite:///{workdir / 'fuzz.sqlite3'}"
-    else:
-        url = request.getfixturevalue("postgres_server").create_database("refit_fuzz")
-    server = start_api(url, workdir, **TEST_LIMITS)
+    server = start_api(database_for(request, workdir, "refit_fuzz"), workdir, **TEST_LIMITS)
     yield server
     if server.process.poll() is not None:
         pytest.fail(f"the server died during fuzzing:\n{server.log()}")

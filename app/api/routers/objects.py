@@ -34,8 +34,14 @@ def _non_finite(value: Any, path: str = "") -> str | None:
     return None
 
 
-def object_out(row: AssemblyObjectRow) -> ObjectOut:
-    return ObjectOut.model_validate({"id": row.id, "name": row.name, "geometry": row.geometry, "features": row.features, "created_at": row.created_at})
+def object_json(row: AssemblyObjectRow) -> dict[str, Any]:
+    """An object as JSON, straight from its stored columns.
+
+    The geometry and features were validated when they were stored, so lists do not validate them
+    again through pydantic (that halved the latency of GET /objects; docs/benchmarks.md); the
+    schemathesis test checks that these bodies still conform to `ObjectOut`.
+    """
+    return {"id": row.id, "name": row.name, "geometry": row.geometry, "features": row.features, "created_at": row.created_at.isoformat()}
 
 
 def get_object_row(session: SessionDep, object_id: int) -> AssemblyObjectRow:
@@ -62,7 +68,7 @@ def create_object(spec: Annotated[AssemblyObject, Body()], session: SessionDep, 
     row = AssemblyObjectRow(name=spec.name, geometry=geometry, features=feats)
     session.add(row)
     session.flush()
-    body = object_out(row).model_dump(mode="json")
+    body = object_json(row)
     idem.record(session, h, 201, body)
     try:
         session.commit()
@@ -80,17 +86,17 @@ def list_objects(
     _: ReadKey,
     page: PageDep,
     name: Annotated[str | None, Query(max_length=200, description="Only objects with exactly this name.")] = None,
-) -> Page[ObjectOut]:
+) -> JSONResponse:
     stmt = select(AssemblyObjectRow)
     if name is not None:
         stmt = stmt.where(AssemblyObjectRow.name == name)
     rows, nxt = paginate(session, stmt, AssemblyObjectRow.id, page.limit, page.cursor)
-    return Page[ObjectOut](items=[object_out(r) for r in rows], next_cursor=nxt)
+    return JSONResponse({"items": [object_json(r) for r in rows], "next_cursor": nxt})
 
 
 @router.get("/{object_id}", response_model=ObjectOut, responses=responses(404))
-def get_object(object_id: PathId, session: SessionDep, _: ReadKey) -> ObjectOut:
-    return object_out(get_object_row(session, object_id))
+def get_object(object_id: PathId, session: SessionDep, _: ReadKey) -> JSONResponse:
+    return JSONResponse(object_json(get_object_row(session, object_id)))
 
 
 @router.delete("/{object_id}", status_code=204, responses=responses(404, 409))
