@@ -1,0 +1,122 @@
+"""A registry for the rendering tests: the paper's group A over the API, plus a finished job and a
+reconfigured controller written straight into the database (only a worker can make those).
+
+The ETCL part of the job's result is computed with `app.control.etcl` from the stored objects; the
+similarity, learning-curve and test-episode arrays are seeded random numbers, because the browser
+tests check that the pages show what is stored, not what a training run would give.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import json
+from dataclasses import dataclass
+
+import numpy as np
+from safetensors.numpy import save
+
+from app.control.etcl import Gains, Reference, reconfigure
+from app.control.fpm import DIMENSIONS
+from app.control.geometry import parse_assembly_object
+from app.presets import load_group, tuned_reference
+from app.registry.db import Database
+from app.registry.models import Controller, Job
+from servers import ApiServer
+
+
+@dataclass
+class SeededRegistry:
+    object_ids: dict[str, int]
+    source_ids: list[int]
+    source_names: list[str]
+    job_id: int
+    reconfigured_id: int
+    result: dict
+    agent_digests: dict[str, str]
+
+
+def _safetensors(seed: int) -> bytes:
+    rng = np.random.default_rng(seed)
+    return save({"w": rng.standard_normal((4, 3)).astype(np.float32)})
+
+
+def seed_registry(server: ApiServer, rng_seed: int = 7) -> SeededRegistry:
+    rng = np.random.default_rng(rng_seed)
+    group = load_group("A")
+    ref = tuned_reference("A")
+    object_ids: dict[str, int] = {}
+    with server.client(server.admin_key) as c:
+        for p in group:
+            r = c.post("/api/v1/objects", json=p.assembly.spec.model_dump(mode="json"))
+            assert r.status_code == 201, r.text
+            object_ids[p.assembly.name] = r.json()["id"]
+        sources, names = [], []
+        for i, p in enumerate(group[:4]):
+            gains = reconfigure(p.assembly, [ref]).gains.as_dict()
+            data = {"object_id": str(object_ids[p.assembly.name]), "name": f"{p.assembly.name} source", "gains": json.dumps(gains)}
+            files = None
+            if i == 0:  # one source with an agent, to test the download and its sha256
+                files = {"actor": ("actor.safetensors", io.BytesIO(_safetensors(1))), "critic": ("critic.safetensors", io.BytesIO(_safetensors(2)))}
+            r = c.post("/api/v1/controllers", data=data, files=files) if files else c.post("/api/v1/controllers", json={**data, "object_id": int(data["object_id"]), "gains": gains})
+            assert r.status_code == 201, r.text
+            sources.append(r.json()["id"])
+            names.append(p.assembly.name)
+            if i == 0:
+                agent = r.json()["agent"]
+                digests = {"actor": agent["actor"]["digest"], "critic": agent["critic"]["digest"]}
+        target = group[4].assembly
+        srcs = [c.get(f"/api/v1/controllers/{cid}").json() for cid in sources]
+    refs = [Reference(parse_assembly_object(p.assembly.spec), gains=Gains.from_dict(s["gains"])) for p, s in zip(group[:4], srcs)]
+    etcl = reconfigure(target, refs).as_dict()
+    for pr, name in zip(etcl["per_reference"], names):
+        pr.setdefault("reference", name)
+
+    n_src, n_dim = len(sources), len(DIMENSIONS)
+    n_step = rng.uniform(-40, -5, (n_src, n_dim))
+    graph = rng.uniform(0, 0.4, (n_src, n_dim))
+    sim = n_step / 100 + graph
+    w = np.exp(sim * 5)
+    weights = w / w.sum(axis=0, keepdims=True)
+    t = np.linspace(0, 4, 81)
+    returns = list(np.cumsum(rng.normal(0.6, 2.0, 60)) - 80)
+    baseline = list(np.cumsum(rng.normal(0.3, 2.0, 60)) - 85)
+    force = np.column_stack([np.sin(3 * t) * 2, np.cos(2 * t), -10 * (1 - np.exp(-t))])
+    moment = np.column_stack([0.05 * np.sin(5 * t), 0.04 * np.cos(4 * t), 0.01 * t])
+    gains_eff = np.tile(np.array(list(etcl["gains"].values())), (len(t), 1)) * (1 + 0.3 * np.sin(t))[:, None]
+    tcp = np.column_stack([2e-4 * np.sin(2 * t) * np.exp(-t), 1e-4 * np.cos(3 * t) * np.exp(-t), 0.02 - 0.005 * t])
+    result = {
+        "etcl": etcl,
+        "similarity": {
+            "sources": names, "source_controller_ids": sources, "dimensions": list(DIMENSIONS),
+            "n_step_reward": n_step.round(4).tolist(), "graph_term": graph.round(4).tolist(),
+            "similarity": sim.round(4).tolist(), "weights": weights.round(4).tolist(),
+        },
+        "training": {"returns": returns, "warmup_episodes": 10, "method": "wdpd"},
+        "baseline": {"returns": baseline},
+        "evaluation": {"success_rate": 0.9, "mean_force_n": 6.1, "peak_force_n": 14.2, "episodes": 10},
+        "test_episode": {"t_s": t.tolist(), "force_n": force.tolist(), "moment_nm": moment.tolist(),
+                         "gains_effective": gains_eff.tolist(), "tcp_m": tcp.tolist(), "success": True},
+        "artefact": {"sha256": digests["actor"], "size_bytes": 0},
+    }
+    db = Database(server.database_url)
+    try:
+        with db.session() as s:
+            now = dt.datetime.now(dt.timezone.utc)
+            job = Job(kind="reconfigure", state="succeeded", stage="packaging", progress=1.0, message="done",
+                      target_object_id=object_ids[target.name], result=result, started_at=now, finished_at=now,
+                      params={"target_object_id": object_ids[target.name], "source_controller_ids": sources, "episodes": 60, "seed": 0, "law": "theorem", "method": "wdpd"})
+            s.add(job)
+            s.flush()
+            ctrl = Controller(object_id=object_ids[target.name], kind="reconfigured", name=f"{target.name} reconfigured",
+                              gains=etcl["gains"], metrics=result["evaluation"], parent_job_id=job.id,
+                              source_controller_ids=sources, actor_digest=digests["actor"], critic_digest=digests["critic"])
+            s.add(ctrl)
+            s.flush()
+            job.result = {**result, "controller_id": ctrl.id}
+            s.commit()
+            job_id, ctrl_id = job.id, ctrl.id
+    finally:
+        db.dispose()
+    return SeededRegistry(object_ids, sources, names, job_id, ctrl_id, {**result, "controller_id": ctrl_id}, digests)
+
