@@ -11,6 +11,7 @@ One zip file:
 - `policy.safetensors`: the actor's weights (for retraining).
 - `ros2_controllers.yaml`: the gains as a ros2_control admittance-style parameter file with bounds.
 - `README.md`: what the controller is for and how to run it.
+- `manifest.sha256`: the sha256 of manifest.json's bytes (the manifest covers the rest).
 
 Members carry a fixed timestamp and sorted order, so the same agent gives the same bytes.
 """
@@ -30,7 +31,9 @@ import torch
 import yaml
 from torch import nn
 
-from app.artefact.runtime import FORMAT, FORMAT_VERSION, MANIFEST, ONNX_INPUT, ONNX_OUTPUT, POLICY_ONNX, sha256
+from app.artefact.runtime import (
+    FORMAT, FORMAT_VERSION, MANIFEST, MANIFEST_DIGEST, ONNX_INPUT, ONNX_OUTPUT, POLICY_ONNX, sha256,
+)
 from app.control.controller import DIMENSIONS, ControllerConfig, ObservationScale
 from app.learning.agent import load_agent
 
@@ -216,6 +219,7 @@ def build_bundle(
     files["README.md"] = _readme(manifest).encode()
     manifest["files"] = {name: sha256(data) for name, data in sorted(files.items())}
     files[MANIFEST] = json.dumps(manifest, indent=2, sort_keys=True).encode()
+    files[MANIFEST_DIGEST] = (sha256(files[MANIFEST]) + "\n").encode()
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()

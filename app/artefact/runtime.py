@@ -30,6 +30,9 @@ from app.control.controller import ControllerConfig, MHCCController, decouple
 FORMAT = "refit-controller-bundle"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+#: sha256 (hex) of manifest.json's exact bytes: the manifest lists every other file's digest, and this
+#: member covers the manifest itself, so a changed byte anywhere in the bundle is caught
+MANIFEST_DIGEST = "manifest.sha256"
 POLICY_ONNX = "policy.onnx"
 ONNX_INPUT = "observation"
 ONNX_OUTPUT = "revision_factors"
@@ -52,8 +55,10 @@ def read_verified(path: str | Path) -> tuple[dict[str, Any], dict[str, bytes]]:
         raise BundleError(f"{path}: not a readable bundle ({exc})") from None
     except Exception as exc:  # zlib errors and CRC mismatches of a damaged member
         raise BundleError(f"{path}: damaged bundle ({exc})") from None
-    if MANIFEST not in files:
-        raise BundleError(f"{path}: no {MANIFEST}")
+    if MANIFEST not in files or MANIFEST_DIGEST not in files:
+        raise BundleError(f"{path}: no {MANIFEST} or {MANIFEST_DIGEST}")
+    if files[MANIFEST_DIGEST].strip() != sha256(files[MANIFEST]).encode():
+        raise BundleError(f"{path}: {MANIFEST} was changed (its sha256 does not match {MANIFEST_DIGEST})")
     try:
         manifest = json.loads(files[MANIFEST])
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -65,7 +70,7 @@ def read_verified(path: str | Path) -> tuple[dict[str, Any], dict[str, bytes]]:
             f"{path}: format version {manifest.get('format_version')!r} is not supported (this runtime reads {FORMAT_VERSION})"
         )
     digests = manifest.get("files", {})
-    extra = sorted(set(files) - set(digests) - {MANIFEST})
+    extra = sorted(set(files) - set(digests) - {MANIFEST, MANIFEST_DIGEST})
     if extra:
         raise BundleError(f"{path}: files not listed in the manifest: {', '.join(extra)}")
     for name, digest in digests.items():
