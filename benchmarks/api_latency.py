@@ -125,9 +125,45 @@ def plot(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def page_serialisation(limit: int, repeats: int = 200) -> dict[str, float]:
+    """One page of objects as JSON: validated through pydantic (`Page[ObjectOut]`, as a response_model
+    would) against the direct dict of stored columns that GET /objects sends (ms per page)."""
+    import datetime as dt
+
+    from fastapi.encoders import jsonable_encoder
+
+    from app.api.schemas import ObjectOut, Page
+    from app.control.etcl import features
+    from app.control.geometry import parse_assembly_object
+
+    rows = []
+    for i in range(limit):
+        geometry = parse_assembly_object(cuboid(i)).spec.model_dump(mode="json")
+        rows.append({"id": i + 1, "name": geometry["name"], "geometry": geometry, "features": features(parse_assembly_object(geometry)), "created_at": dt.datetime.now(dt.timezone.utc)})
+
+    def via_pydantic() -> bytes:
+        page = Page[ObjectOut](items=[ObjectOut.model_validate(r) for r in rows], next_cursor=None)
+        return json.dumps(jsonable_encoder(Page[ObjectOut].model_validate(page.model_dump()))).encode()
+
+    def direct() -> bytes:
+        return json.dumps({"items": [{**r, "created_at": r["created_at"].isoformat()} for r in rows], "next_cursor": None}).encode()
+
+    out = {}
+    for name, fn in (("pydantic_ms", via_pydantic), ("direct_ms", direct)):
+        fn()
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        out[name] = (time.perf_counter() - t0) / repeats * 1e3
+    return out
+
+
 def main(args: Args | None = None) -> dict:
     args = args or Args()
     results: dict[str, dict] = {}
+    ser = page_serialisation(args.limit)
+    print(f"one page of {args.limit} objects to JSON: via pydantic {ser['pydantic_ms']:.2f} ms, direct {ser['direct_ms']:.2f} ms "
+          f"(x{ser['pydantic_ms'] / ser['direct_ms']:.1f})")
     pg = PostgresServer.start(durable=True)
     try:
         with tempfile.TemporaryDirectory(prefix="refit-bench-") as tmp, Progress(
@@ -149,7 +185,7 @@ def main(args: Args | None = None) -> dict:
             r["ratio_to_health_p50"] = r["p50_ms"] / base
             print(f"{backend:<11}{label:<24}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['throughput_rps']:>9.0f}{r['ratio_to_health_p50']:>10.2f}{r['errors']:>8}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results}, indent=2))
+    args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "page_serialisation": ser, "results": results}, indent=2))
     plot(results, args.out.with_suffix(".png"))
     print(f"written {args.out} and {args.out.with_suffix('.png')}")
     return results

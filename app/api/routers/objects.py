@@ -38,7 +38,7 @@ def object_json(row: AssemblyObjectRow) -> dict[str, Any]:
     """An object as JSON, straight from its stored columns.
 
     The geometry and features were validated when they were stored, so lists do not validate them
-    again through pydantic (that halved the latency of GET /objects; docs/benchmarks.md); the
+    again through pydantic (see the page-serialisation figure in docs/benchmarks.md); the
     schemathesis test checks that these bodies still conform to `ObjectOut`.
     """
     return {"id": row.id, "name": row.name, "geometry": row.geometry, "features": row.features, "created_at": row.created_at.isoformat()}
