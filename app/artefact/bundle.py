@@ -154,6 +154,17 @@ def _readme(manifest: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def simulation_specs(obj: dict, gains: dict) -> tuple[ControllerConfig, ObservationScale, dict]:
+    """The controller settings, observation scales and environment configuration the agent was trained with."""
+    from app.sim.env import PegInHoleEnv
+
+    env = PegInHoleEnv(obj, gains)
+    try:
+        return env.controller_config, env.config.obs_scale, env.config.to_dict()
+    finally:
+        env.close()
+
+
 def canonical_sha256(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
@@ -177,9 +188,7 @@ def build_bundle(
     record = agent.record
     gains = record["gains"]
     if controller is None or observation_scale is None or env_config is None:
-        from app.sim.env import specs_for
-
-        c, s, e = specs_for(record["object"], gains)
+        c, s, e = simulation_specs(record["object"], gains)
         controller, observation_scale, env_config = controller or c, observation_scale or s, env_config or e
     divisors = observation_divisors(observation_scale, controller.depth_m)
     graph = PolicyGraph(agent.actor, divisors, observation_scale.clip)
