@@ -125,3 +125,28 @@ def test_cli_keys_create_prints_a_working_key(api_server):
     bad = subprocess.run([sys.executable, "-c", "from app.cli import main; main()", "keys", "create", "--scope", "root"],
                          env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "--scope" in bad.stderr
+
+
+def test_health_is_503_when_the_database_is_unreachable(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+    from servers import free_port
+    from app.settings import Settings
+
+    closed = free_port()  # nothing listens there
+    settings = Settings(database_url=f"postgresql://postgres@127.0.0.1:{closed}/none", store_dir=tmp_path / "store", migrate_on_start=False)
+    with TestClient(create_app(settings)) as c:
+        r = c.get("/api/v1/health")
+        assert r.status_code == 503
+        assert r.json()["status"] == "unavailable" and r.json()["database"].startswith("unreachable") and r.json()["store"] == "ok"
+
+
+def test_bad_settings_are_refused():
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    with pytest.raises(ValidationError, match="at least 16 characters"):
+        Settings(bootstrap_api_key="short")
+    assert Settings(database_url="postgres://u@h/db").sqlalchemy_url == "postgresql+psycopg://u@h/db"
