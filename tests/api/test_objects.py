@@ -121,3 +121,20 @@ def test_etcl_matches_the_library(client, law):
     assert r.json()["per_reference"][0]["controller_id"] == ctrl["id"]
     missing = client.get(f"/api/v1/objects/{target['id']}/etcl", params={"reference": 10**9})
     assert missing.status_code == 422 and missing.json()["errors"][0]["field"] == "reference"
+
+
+def test_racing_requests_with_one_idempotency_key_make_one_object(client, api_server, keys):
+    """Eight simultaneous POSTs with one key: one object, eight identical answers."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    body, key = cuboid(), unique("race")
+
+    def post(_):
+        with api_server.client(keys["write"]) as c:
+            return c.post("/api/v1/objects", json=body, headers={"Idempotency-Key": key})
+
+    with ThreadPoolExecutor(8) as pool:
+        answers = list(pool.map(post, range(8)))
+    assert {r.status_code for r in answers} == {201}
+    assert len({r.json()["id"] for r in answers}) == 1
+    assert len(client.get("/api/v1/objects", params={"name": body["name"]}).json()["items"]) == 1
