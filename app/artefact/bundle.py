@@ -64,9 +64,12 @@ class PolicyGraph(nn.Module):
 
 def export_onnx(graph: PolicyGraph) -> bytes:
     """ONNX bytes of the policy graph (torch.export-based exporter, dynamic batch)."""
+    import logging
     import warnings
 
     graph.eval()
+    # the exporter logs a line per optional operator library it does not find (torchvision): not ours
+    logging.getLogger("torch.onnx").setLevel(logging.ERROR)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(

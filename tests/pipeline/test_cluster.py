@@ -1,0 +1,153 @@
+"""The production topology on loopback: PostgreSQL, Redis, two Celery worker processes and the API,
+all real processes. Submit over HTTP, wait, download the result, and survive the faults of issue 6."""
+
+from __future__ import annotations
+
+import hashlib
+import time
+
+import pytest
+
+from app.presets import preset
+from pipeline.cluster import Cluster, RedisServer, start_cluster, wait_for
+from servers import postgres_server  # noqa: F401  (fixture)
+
+pytestmark = [pytest.mark.services, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def redis_server():
+    server = RedisServer.start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def cluster(postgres_server, redis_server, tmp_path_factory):  # noqa: F811
+    workdir = tmp_path_factory.mktemp("cluster")
+    url = postgres_server.create_database("cluster")
+    c = start_cluster(url, redis_server.url, workdir, workers=2)
+    loaded = c.cli("seed", "load")
+    assert loaded.returncode == 0, loaded.stderr
+    yield c
+    c.stop()
+
+
+@pytest.fixture(scope="module")
+def group_a(cluster: Cluster) -> dict:
+    """The target object (A5) and the ids of group A's source controllers."""
+    with cluster.client() as client:
+        target = client.post("/api/v1/objects", json=preset("A", 5).assembly.to_dict()).raise_for_status().json()
+        sources = [c["id"] for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
+                   if c["name"].startswith("A")]
+    assert len(sources) == 4
+    return {"target": target["id"], "sources": sources}
+
+
+def submit(client, group_a, key: str | None = None, **kw) -> dict:
+    body = {"target_object_id": group_a["target"], "source_controller_ids": group_a["sources"], "method": "wdpd",
+            "episodes": 6, "seed": 0, "eval_starts": 3, **kw}
+    headers = {"Idempotency-Key": key} if key else {}
+    r = client.post("/api/v1/reconfigurations", json=body, headers=headers)
+    assert r.status_code == 202, r.text
+    return r.json()
+
+
+def test_submit_wait_download(cluster, group_a):
+    with cluster.client() as client:
+        job = submit(client, group_a)
+        assert job["state"] == "queued"
+        done = wait_for(client, job["id"], timeout=600)
+        assert done["state"] == "succeeded", (done, cluster.logs())
+        result = done["result"]
+        for key in ("etcl", "similarity", "training", "evaluation", "test_episode", "controller_id", "artefact"):
+            assert key in result
+        sim = result["similarity"]
+        assert len(sim["sources"]) == 4 and all(len(row) == 6 for row in sim["weights"])
+        assert set(result["similarity_parts"]) == {str(i) for i in group_a["sources"]}
+        ctrl = client.get(f"/api/v1/controllers/{result['controller_id']}").json()
+        assert ctrl["kind"] == "reconfigured" and ctrl["parent_job_id"] == job["id"]
+        assert ctrl["source_controller_ids"] == group_a["sources"]
+        r = client.get(f"/api/v1/controllers/{result['controller_id']}/artefact")
+        assert r.status_code == 200
+        digest = hashlib.sha256(r.content).hexdigest()
+        assert digest == result["artefact"]["sha256"] == r.headers["ETag"].strip('"')
+
+
+def test_similarity_parts_ran_on_both_workers(cluster, group_a):
+    """One message per source: with two workers both take parts (the logs name the task per worker)."""
+    with cluster.client() as client:
+        job = submit(client, group_a, seed=1)
+        assert wait_for(client, job["id"])["state"] == "succeeded"
+    busy = [w for w in cluster.workers if "refit.similarity_part" in w.log()]
+    assert len(busy) == 2, cluster.logs()
+
+
+def test_same_idempotency_key_one_job(cluster, group_a):
+    with cluster.client() as client:
+        first = submit(client, group_a, key="idem-cluster-1", episodes=2, seed=7)
+        again = submit(client, group_a, key="idem-cluster-1", episodes=2, seed=7)
+        assert first["id"] == again["id"]
+        jobs = client.get("/api/v1/reconfigurations", params={"limit": 100}).json()["items"]
+        assert sum(1 for j in jobs if j["params"].get("seed") == 7) == 1
+        assert wait_for(client, first["id"])["state"] == "succeeded"
+
+
+def test_worker_killed_mid_transfer_resumes_from_checkpoint(cluster, group_a):
+    with cluster.client() as client:
+        job = submit(client, group_a, episodes=30, seed=2)
+        # past the first checkpoint (every 10 episodes), well before the end
+        running = wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 13)
+        assert running["stage"] == "transfer"
+        for w in cluster.workers:
+            if w.process.poll() is None:
+                w.kill()
+        replacement = cluster.start_worker("after-kill")
+        done = wait_for(client, job["id"], timeout=600)
+        assert done["state"] == "succeeded", (done, cluster.logs())
+        assert done["result"]["training"]["resumed_from_episode"] >= 10
+        assert done["attempts"] >= 2
+        mine = [c for c in client.get("/api/v1/controllers", params={"kind": "reconfigured", "limit": 100}).json()["items"]
+                if c["parent_job_id"] == job["id"]]
+        assert len(mine) == 1
+    assert replacement.process.poll() is None
+    cluster.start_worker("w-restored")  # keep two workers for the tests after this one
+
+
+def test_redis_restart_while_a_job_runs(cluster, group_a, redis_server):
+    with cluster.client() as client:
+        job = submit(client, group_a, episodes=20, seed=3)
+        wait_for(client, job["id"], until=lambda j: j["state"] == "running")
+        redis_server.restart(down_s=3)
+        done = wait_for(client, job["id"], timeout=600)
+        assert done["state"] == "succeeded", (done, cluster.logs())
+        # and the cluster still takes new work after the restart
+        after = submit(client, group_a, episodes=2, seed=4)
+        assert wait_for(client, after["id"])["state"] == "succeeded"
+
+
+def test_a_failing_simulation_fails_the_job_and_the_worker_goes_on(cluster, group_a):
+    # A valid contract that the scene builder refuses: a sliver with an 8.5 degree corner.
+    needle = {"name": "sliver", "section": {"kind": "polygon", "vertices_mm": [[0, 0], [20, 0], [0, 3]]}, "depth_mm": 20.0}
+    with cluster.client() as client:
+        obj = client.post("/api/v1/objects", json=needle).raise_for_status().json()
+        bad = client.post("/api/v1/reconfigurations", json={
+            "target_object_id": obj["id"], "source_controller_ids": group_a["sources"], "method": "direct",
+            "episodes": 2, "seed": 0, "eval_starts": 1}).raise_for_status().json()
+        failed = wait_for(client, bad["id"])
+        assert failed["state"] == "failed" and failed["error"], failed
+        assert "Traceback" not in failed["error"] and "corner too sharp" in failed["error"]
+        good = submit(client, group_a, episodes=2, seed=5)
+        assert wait_for(client, good["id"])["state"] == "succeeded"
+
+
+def test_cancel_stops_at_the_next_episode(cluster, group_a):
+    with cluster.client() as client:
+        job = submit(client, group_a, episodes=200, seed=6, method="direct")
+        wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 2)
+        assert client.post(f"/api/v1/reconfigurations/{job['id']}/cancel").status_code == 202
+        t0 = time.monotonic()
+        done = wait_for(client, job["id"], timeout=120)
+        assert done["state"] == "cancelled"
+        assert time.monotonic() - t0 < 60
+        assert done["result"]["live"]["episode"] < 200
