@@ -185,7 +185,7 @@ def _section_polygon(section: _Section, path: str, errors: list[FieldError]) -> 
         w, h = section.width_mm / 2, section.height_mm / 2
         poly = Polygon([(-w, -h), (w, -h), (w, h), (-w, h)])
     elif isinstance(section, RegularPolygonSection):
-        phi = math.radians(section.rotation_deg) + 2 * math.pi * np.arange(section.sides) / section.sides
+        phi = math.radians(section.rotation_deg % 360.0) + 2 * math.pi * np.arange(section.sides) / section.sides
         poly = Polygon(np.column_stack([np.cos(phi), np.sin(phi)]) * section.circumradius_mm)
     elif isinstance(section, PolygonSection):
         pts = np.asarray(section.vertices_mm, dtype=float)
@@ -269,6 +269,12 @@ def resolve(obj: AssemblyObject) -> ResolvedSection:
     # The contact is on the outer surface; an enclosed void changes the area and centroid only.
     ring = orient(Polygon(poly.exterior), sign=1.0)
     verts = np.asarray(ring.exterior.coords)[:-1]
+    # Drop repeated vertices (zero-length edges have no normal); float round-off of huge
+    # rotations or dense circles can produce them.
+    step = np.hypot(*(np.roll(verts, -1, axis=0) - verts).T)
+    verts = verts[step > 1e-9 * max(1.0, float(np.abs(verts).max()))]
+    if len(verts) < 3:
+        raise GeometryError([FieldError("section", "the outline collapses to fewer than 3 distinct vertices")])
     c = poly.centroid
     resolved = ResolvedSection(
         vertices_mm=verts - np.array([c.x, c.y]), area_mm2=float(poly.area), centroid_mm=(c.x, c.y), holes_ignored=holes

@@ -106,3 +106,11 @@ def test_tilt_moment_stiffness():
     tilt = 1e-3
     m = wrench(a, [[0, 0, a.depth_m, tilt, 0, 0], [0, 0, a.depth_m, -tilt, 0, 0]], clearance_m=0.0, heights=256)
     assert (m[1, 3] - m[0, 3]) / (2 * tilt) == pytest.approx(g["alpha"], rel=1e-3)
+
+
+def test_huge_rotation_and_dense_polygon_stay_finite():
+    """Round-off of a huge rotation must not leave zero-length edges (NaN normals)."""
+    a = asm({"kind": "regular_polygon", "sides": 2402, "circumradius_mm": 5, "rotation_deg": -4e16})
+    s = shape_scales(a.section).as_dict()
+    assert all(math.isfinite(v) for v in s.values())
+    assert s["x"] == pytest.approx(math.pi / 2, rel=1e-5)

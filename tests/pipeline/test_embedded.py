@@ -1,0 +1,56 @@
+"""The embedded default: `refit serve` with REFIT_BROKER_URL empty runs the API and one worker over
+the filesystem broker, on SQLite; no Redis, no PostgreSQL. Also the job's server-sent events."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from app.presets import preset
+from pipeline.cluster import FAST_LEASES, REPO, wait_for
+from servers import start_api
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def embedded(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("embedded")
+    url = f"sqlite:///{workdir / 'refit.sqlite3'}"
+    api = start_api(url, workdir, worker=True, REFIT_BROKER_URL="", **FAST_LEASES)
+    env = {"REFIT_DATABASE_URL": url, "REFIT_STORE_DIR": str(api.store_dir), "REFIT_DATA_DIR": str(workdir / "data")}
+    import os
+
+    loaded = subprocess.run([sys.executable, "-m", "app.cli", "seed", "load"], env={**os.environ, **env}, cwd=REPO,
+                            capture_output=True, text=True, timeout=300)
+    assert loaded.returncode == 0, loaded.stderr
+    again = subprocess.run([sys.executable, "-m", "app.cli", "seed", "load"], env={**os.environ, **env}, cwd=REPO,
+                           capture_output=True, text=True, timeout=300)
+    assert json.loads(again.stdout) == {"objects": 0, "controllers": 0, "reused": 8}  # twice changes nothing
+    yield api
+    api.stop()
+
+
+def test_embedded_job_with_live_events(embedded):
+    with embedded.client(embedded.admin_key) as client:
+        target = client.post("/api/v1/objects", json=preset("B", 5).assembly.to_dict()).raise_for_status().json()
+        sources = [c["id"] for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
+                   if c["name"].startswith("B")]
+        job = client.post("/api/v1/reconfigurations", json={
+            "target_object_id": target["id"], "source_controller_ids": sources, "episodes": 4, "eval_starts": 2,
+        }).raise_for_status().json()
+        events = []
+        with client.stream("GET", f"/api/v1/reconfigurations/{job['id']}/events", timeout=600) as resp:
+            assert resp.status_code == 200 and resp.headers["content-type"].startswith("text/event-stream")
+            for line in resp.iter_lines():
+                if line.startswith("data: "):
+                    events.append(json.loads(line[6:]))
+        assert events[-1]["state"] == "succeeded", events[-1]
+        progress = [e["progress"] for e in events]
+        assert progress == sorted(progress) and len(events) >= 3
+        assert {e["stage"] for e in events} >= {"similarity", "transfer"}
+        done = wait_for(client, job["id"])
+        assert done["result"]["controller_id"]
