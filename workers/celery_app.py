@@ -27,12 +27,13 @@ def broker_config(settings: Settings) -> tuple[str, dict]:
     if settings.broker_url:
         return settings.broker_url, {"visibility_timeout": VISIBILITY_TIMEOUT_S}
     folder = Path(settings.data_dir).resolve() / "broker"
-    for sub in ("queue", "processed"):
+    for sub in ("queue", "processed", "control"):
         (folder / sub).mkdir(parents=True, exist_ok=True)
     return "filesystem://", {
         "data_folder_in": str(folder / "queue"),
         "data_folder_out": str(folder / "queue"),
         "processed_folder": str(folder / "processed"),
+        "control_folder": str(folder / "control"),  # exchange bindings; the default is ./control
         "store_processed": False,
     }
 
