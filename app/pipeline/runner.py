@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import time
 import traceback
 
 from sqlalchemy import select, update
@@ -54,7 +55,9 @@ def advance(ctx: PipelineContext, job_id: int) -> str:
                 if _similarity(ctx, job):
                     continue
                 return "waiting"
+            t0 = time.time()
             stages.STAGE_FUNCTIONS[stage](ctx, job)
+            _record_timing(ctx, job_id, stage, time.time() - t0)
     except jobs.JobCancelled:
         jobs.finish(ctx.db, job_id, ctx.owner, "cancelled", message="cancelled by the client")
         return "cancelled"
@@ -65,6 +68,11 @@ def advance(ctx: PipelineContext, job_id: int) -> str:
         # The transport decides: retry a transient error, or fail the job with the message.
         jobs.release(ctx.db, job_id, ctx.owner)
         raise
+
+
+def _record_timing(ctx: PipelineContext, job_id: int, key: str, value: float) -> None:
+    """Wall time per stage in `result.timings` (seconds; the similarity stage from its first dispatch)."""
+    jobs.update_result(ctx.db, job_id, lambda r: r.setdefault("timings", {}).__setitem__(key, value))
 
 
 def fail(ctx: PipelineContext, job_id: int, message: str) -> None:
@@ -79,7 +87,12 @@ def _similarity(ctx: PipelineContext, job: stages.JobView) -> bool:
     missing = [i for i in ids if str(i) not in parts]
     if not missing:
         stages._set(ctx, job.id, "similarity", stages.combine_similarity(job))
+        started = job.result.get("timings", {}).get("similarity_started_at")
+        if started is not None:
+            _record_timing(ctx, job.id, "similarity", time.time() - started)
         return True
+    if "similarity_started_at" not in job.result.get("timings", {}):
+        _record_timing(ctx, job.id, "similarity_started_at", time.time())
     with ctx.db.session() as s:
         s.execute(update(Job).where(Job.id == job.id, Job.lease_owner == ctx.owner).values(
             lease_owner=PARTS, lease_expires_at=utcnow() + dt.timedelta(seconds=ctx.lease_s),
