@@ -77,6 +77,8 @@ function cancelButton(job) {
   return b;
 }
 
+const METHODS = { wdpd: "WDPD (paper)", equal: "equal weights", most: "most similar source", least: "least similar source", direct: "direct training" };
+
 function newJobForm(objects, sources, objName, onCreated) {
   const target = h("select", { id: "job-target", name: "target_object_id" }, objects.map((o, i) => h("option", { value: o.id, selected: i === objects.length - 1 }, `${o.name} (#${o.id})`)));
   const sourceBoxes = sources.map((c) => h("label", { class: "check" },
@@ -84,6 +86,8 @@ function newJobForm(objects, sources, objName, onCreated) {
   const episodes = h("input", { id: "job-episodes", name: "episodes", type: "number", value: 200, min: 1, step: 1 });
   const seed = h("input", { id: "job-seed", name: "seed", type: "number", value: 0, min: 0, step: 1 });
   const law = h("select", { id: "job-law", name: "law" }, ["theorem", "paper"].map((l) => h("option", { value: l }, l)));
+  const method = h("select", { id: "job-method", name: "method" }, Object.entries(METHODS).map(([m, label]) => h("option", { value: m }, label)));
+  const evalStarts = h("input", { id: "job-eval-starts", name: "eval_starts", type: "number", value: 100, min: 1, step: 1 });
   const out = h("div", { id: "job-form-result" });
   const form = h("form", { class: "job", id: "job-form" },
     h("label", { for: "job-target" }, "Target object"), target,
@@ -92,11 +96,14 @@ function newJobForm(objects, sources, objName, onCreated) {
       h("div", {}, h("label", { for: "job-episodes" }, "Episodes"), episodes),
       h("div", {}, h("label", { for: "job-seed" }, "Seed"), seed),
       h("div", {}, h("label", { for: "job-law" }, "ETCL law"), law)),
+    h("div", { class: "row" },
+      h("div", {}, h("label", { for: "job-method" }, "Method"), method),
+      h("div", {}, h("label", { for: "job-eval-starts" }, "Evaluation starts"), evalStarts)),
     out, h("p", {}, h("button", { type: "submit", id: "job-submit" }, "Start")));
   form.addEventListener("submit", async (ev) => {
     ev.preventDefault();
     const ids = [...form.querySelectorAll("input[name=source]:checked")].map((i) => Number(i.value));
-    const body = { target_object_id: Number(target.value), episodes: Number(episodes.value), seed: Number(seed.value), law: law.value, method: "wdpd" };
+    const body = { target_object_id: Number(target.value), episodes: Number(episodes.value), seed: Number(seed.value), law: law.value, method: method.value, eval_starts: Number(evalStarts.value) };
     if (ids.length) body.source_controller_ids = ids;
     try {
       const job = await api("/api/v1/reconfigurations", { method: "POST", body, headers: { "Idempotency-Key": idempotencyKey() } });
