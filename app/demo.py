@@ -78,7 +78,8 @@ def follow(client: httpx.Client, job_id: int) -> dict:
     """Read the job's server-sent events and draw the progress until the job is finished."""
     job: dict = {}
     columns = (TextColumn("[bold]{task.fields[stage]:<10}"), BarColumn(), TaskProgressColumn(),
-               TextColumn("{task.fields[note]}"), TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn())
+               TextColumn("{task.fields[note]}"), TextColumn("elapsed"), TimeElapsedColumn(),
+               TextColumn("left"), TimeRemainingColumn())
     with Progress(*columns, console=console) as bar:
         task = bar.add_task("job", total=1.0, stage="queued", note="")
         while True:
@@ -90,8 +91,8 @@ def follow(client: httpx.Client, job_id: int) -> dict:
                             continue
                         job = json.loads(line[6:])
                         live = (job.get("result") or {}).get("live") or {}
-                        note = f"episode {live['episode']}/{live['episodes']}, return {live['last_return']:.1f}" \
-                            if "episode" in live else (job.get("message") or "")
+                        note = (f"episode {live['episode']}/{live['episodes']}, return {live['last_return']:.1f}"
+                                if "episode" in live else (job.get("message") or ""))
                         bar.update(task, completed=job["progress"], stage=job.get("stage") or job["state"], note=note)
                 if job.get("state") in ("succeeded", "failed", "cancelled"):
                     return job
