@@ -48,7 +48,7 @@ def _register_sources(server: ApiServer) -> None:
 @pytest.fixture(scope="module")
 def embedded_server(tmp_path_factory: pytest.TempPathFactory):
     workdir = tmp_path_factory.mktemp("web-embedded")
-    server = start_api(f"sqlite:///{workdir / 'refit.sqlite3'}", workdir, REFIT_BROKER_URL="")
+    server = start_api(f"sqlite:///{workdir / 'refit.sqlite3'}", workdir, worker=True, REFIT_BROKER_URL="")
     try:
         _register_sources(server)
         yield server
