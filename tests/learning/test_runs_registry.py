@@ -70,13 +70,13 @@ def test_seed_manifest_verifies_and_detects_tampering(source_dirs, tmp_path):
     seen = []
     load_seed(root, loader=lambda entry, d: seen.append((entry["name"], d.name)))
     assert seen == [(preset("A", 1).name, "1"), (preset("A", 3).name, "3")]
-    res = CliRunner().invoke(app, ["seed", "load", "--root", str(root)])
+    res = CliRunner().invoke(app, ["seed", "load", "--verify-only", "--root", str(root)])
     assert res.exit_code == 0 and '"label": 3' in res.output
     f = root / "A" / "3" / "actor.safetensors"
     f.write_bytes(f.read_bytes()[:-4] + b"\0\0\0\0")
     with pytest.raises(ValueError, match="A/3: actor.safetensors does not match"):
         verify_seed(root)
-    res = CliRunner().invoke(app, ["seed", "load", "--root", str(root)])
+    res = CliRunner().invoke(app, ["seed", "load", "--verify-only", "--root", str(root)])
     assert res.exit_code == 2 and "does not match" in res.output
 
 
@@ -85,5 +85,5 @@ def test_cli_rejects_bad_arguments(tmp_path):
     assert r.exit_code == 2 and "--method" in r.output
     r = CliRunner().invoke(app, ["transfer", "x.json", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--source" in r.output
-    r = CliRunner().invoke(app, ["seed", "load", "--root", str(tmp_path)])
+    r = CliRunner().invoke(app, ["seed", "load", "--verify-only", "--root", str(tmp_path)])
     assert r.exit_code == 2 and "manifest.json" in r.output
