@@ -1,0 +1,275 @@
+"""The Gymnasium peg-in-hole environment `refit/PegInHole-v0` (method.md section 4).
+
+    env = gymnasium.make("refit/PegInHole-v0", assembly_object=OBJ, gains=GAINS, config=EnvConfig())
+
+- OBJ: the geometry contract as a dict, a path to a JSON file, an `AssemblyObject` or an `Assembly`.
+- GAINS: `app.control.etcl.Gains`, a dict of the six gains, or None: ETCL gains (theorem law)
+  from the tuned cuboid of the object's preset group (Table 1's gains), group A for objects that
+  are not presets.
+- observation: float32 (12,), s = [r, F] normalised (`ObservationScale`): the TCP pose relative to
+  the hole's nominal axis and top surface, and the gravity-compensated wrist wrench.
+- action: Box(-1, 1, (6,)), the revision factors a of eq. 12: K_eff = (1 + a) o K. Zeros give the
+  constant-gain controller.
+- reward (eq. 11): r = -h_z z_n - h_F ||F_xyz|| - h_M ||M_xyz||, with z_n = (z_tip + L) / L the
+  remaining insertion as a fraction of L (1 at the top surface, 0 at full depth) and F, M the
+  contact wrench the controller estimates in {A} (F_dec). A failure adds -penalty.
+- episode end: success (terminated) when the true inserted length reaches L - tolerance; failure
+  (terminated, penalised) when |F_dec| or |M_dec| passes its limit; truncation at `max_steps`.
+- info: p (true state [d_x, d_y, l, alpha, beta, gamma]), contact_wrench (true, in {A}),
+  success, failure (reason or ""), gains_effective, tcp (TCP pose), f_dec, depth (estimate).
+- `reset(seed=...)` draws the start from the seeded RNG (`initial_pose`); `options={"pose": r}` starts
+  from a given TCP pose instead.
+- `env.unwrapped.get_state()` / `set_state(snapshot)`: save and restore simulator, controller,
+  step counter, last reading and RNG; stepping afterwards is bit-identical.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from app.control.controller import ControllerConfig, MHCCController, ObservationScale, decouple, observe
+from app.control.etcl import Gains, reconfigure
+from app.control.geometry import Assembly, load_assembly_object
+from app.sim.plant import Plant
+from app.sim.scene import Scene, SceneConfig, build_scene
+
+ENV_ID = "refit/PegInHole-v0"
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Environment parameters (docs/method.md, "The environment")."""
+
+    #: control period T [s]; the physics timestep is `scene.timestep_s`
+    control_period_s: float = 0.01
+    #: scene parameters (timestep, contact elements, robot stiffness, ...)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    #: truncation after this many control steps
+    max_steps: int = 400
+    #: feed speed along -Z [m/s]
+    feed_speed_m_per_s: float = 0.015
+    #: F_ref_z of the compliance law [N]
+    f_ref_z_n: float = 0.0
+    #: per-axis saturation of the TCP increment per control period (m, m, m, rad, rad, rad)
+    max_increment: tuple[float, ...] = (4e-4, 4e-4, 4e-4, 0.005, 0.005, 0.005)
+    #: failure when |F_dec[:3]| [N] or |F_dec[3:]| [N m] passes these
+    force_limit_n: float = 50.0
+    moment_limit_nm: float = 2.0
+    #: reward coefficients of eq. 11: per unit of z_n, per N, per N m
+    h_z: float = 1.0
+    h_f: float = 0.05
+    h_m: float = 1.0
+    #: failure penalty: fixed part plus this much per remaining step (so that failing never pays)
+    failure_penalty: float = 50.0
+    failure_penalty_per_step: float = 1.0
+    #: success when the true inserted length l >= L - tolerance [mm]
+    success_tolerance_mm: float = 0.5
+    #: initial errors, uniform in a disc: lateral radius [mm], tilt [deg]; yaw uniform in +-[deg]
+    initial_lateral_mm: float = 0.6
+    initial_tilt_deg: float = 1.0
+    initial_yaw_deg: float = 0.5
+    #: height of the peg's lowest point above the top surface at the start [mm]
+    start_height_mm: float = 0.5
+    #: sensor noise, Gaussian standard deviation of forces [N] and moments [N m]
+    force_noise_n: float = 0.0
+    moment_noise_nm: float = 0.0
+    #: observation scales
+    obs_scale: ObservationScale = field(default_factory=ObservationScale)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["max_increment"] = list(self.max_increment)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EnvConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"env config: unknown field {', '.join(unknown)}")
+        d = dict(d)
+        if isinstance(d.get("scene"), dict):
+            d["scene"] = SceneConfig.from_dict(d["scene"])
+        if isinstance(d.get("obs_scale"), dict):
+            d["obs_scale"] = ObservationScale.from_dict(d["obs_scale"])
+        if "max_increment" in d:
+            d["max_increment"] = tuple(d["max_increment"])
+        return cls(**d)
+
+
+def preset_group(assembly: Assembly) -> str | None:
+    """The preset group whose object this is (same contract), or None."""
+    from app.presets import all_presets
+
+    for p in all_presets():
+        if p.assembly.spec == assembly.spec:
+            return p.group
+    return None
+
+
+def default_gains(assembly: Assembly) -> Gains:
+    """ETCL gains (theorem law) from the tuned cuboid of the object's group (group A otherwise)."""
+    from app.presets import tuned_reference
+
+    group = preset_group(assembly) or "A"
+    return reconfigure(assembly, [tuned_reference(group)], "theorem").gains
+
+
+def to_gains(gains: Any, assembly: Assembly) -> Gains:
+    if gains is None:
+        return default_gains(assembly)
+    if isinstance(gains, Gains):
+        return gains
+    if isinstance(gains, dict):
+        return Gains.from_dict(gains)
+    arr = np.asarray(gains, dtype=float).reshape(-1)
+    if arr.shape != (6,):
+        raise ValueError("gains: a Gains, a dict of the six gains, six numbers, or None")
+    return Gains(*arr.tolist())
+
+
+def controller_config(scene: Scene, cfg: EnvConfig) -> ControllerConfig:
+    """The controller's configuration for a scene: tool offsets and mass from the scene."""
+    return ControllerConfig(
+        control_period_s=cfg.control_period_s,
+        feed_speed_m_per_s=cfg.feed_speed_m_per_s,
+        f_ref_z_n=cfg.f_ref_z_n,
+        depth_m=scene.depth_m,
+        sensor_to_tip_m=scene.sensor_to_tip_m,
+        tcp_to_tip_m=0.0,
+        tool_mass_kg=scene.peg_mass_kg,
+        tool_com_to_tip_m=scene.peg_com_to_tip_m,
+        max_increment=cfg.max_increment,
+    )
+
+
+class PegInHoleEnv(gym.Env):
+    """Peg-in-hole insertion under the MHCC controller; the agent chooses the revision factors."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, assembly_object: Any, gains: Any = None, config: EnvConfig | dict | None = None):
+        super().__init__()
+        if isinstance(config, dict):
+            config = EnvConfig.from_dict(config)
+        self.config: EnvConfig = config or EnvConfig()
+        self.assembly: Assembly = load_assembly_object(assembly_object)
+        self.gains: Gains = to_gains(gains, self.assembly)
+        self.scene: Scene = build_scene(self.assembly, self.config.scene, self.config.control_period_s)
+        self.plant = Plant(self.scene)
+        self.controller_config = controller_config(self.scene, self.config)
+        self.controller = MHCCController(self.gains, self.controller_config)
+        self.observation_space = spaces.Box(
+            -self.config.obs_scale.clip, self.config.obs_scale.clip, shape=(12,), dtype=np.float32
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
+        self._depth = self.scene.depth_m
+        self._success_l = self._depth - self.config.success_tolerance_mm * 1e-3
+        self._t = 0
+        self._wrench = np.zeros(6)
+        self._dec = None
+
+    # -- helpers --------------------------------------------------------------------------
+    def _read(self) -> None:
+        w = self.plant.sensor_wrench()
+        c = self.config
+        if c.force_noise_n > 0:
+            w[:3] += self.np_random.normal(0.0, c.force_noise_n, 3)
+        if c.moment_noise_nm > 0:
+            w[3:] += self.np_random.normal(0.0, c.moment_noise_nm, 3)
+        self._wrench = w
+        self._pose = self.plant.pose()
+        self._dec = decouple(self._pose, w, self.controller_config)
+
+    def _obs(self) -> np.ndarray:
+        return observe(self._pose, self._dec.wrench_comp, self._depth, self.config.obs_scale)
+
+    def _info(self, success: bool = False, failure: str = "", state=None) -> dict:
+        p, w = state if state is not None else self.plant.state_and_contact()
+        return {
+            "p": p,
+            "contact_wrench": w,
+            "success": success,
+            "failure": failure,
+            "gains_effective": np.array(self.controller.last_gains_eff),
+            "tcp": self._pose.copy(),
+            "f_dec": np.array(self._dec.f_dec),
+            "depth": self._dec.depth_m,
+        }
+
+    def initial_pose(self) -> np.ndarray:
+        """Random initial TCP pose from the environment's RNG (documented ranges)."""
+        c, rng = self.config, self.np_random
+        r = c.initial_lateral_mm * 1e-3 * math.sqrt(rng.uniform())
+        phi = rng.uniform(0, 2 * math.pi)
+        t = math.radians(c.initial_tilt_deg) * math.sqrt(rng.uniform())
+        psi = rng.uniform(0, 2 * math.pi)
+        yaw = math.radians(c.initial_yaw_deg) * rng.uniform(-1, 1)
+        tilt = (t * math.cos(psi), t * math.sin(psi))
+        lowest = self.assembly.section.R_hat_mm * 1e-3 * math.tan(t)
+        z0 = c.start_height_mm * 1e-3 + lowest
+        return np.array([r * math.cos(phi), r * math.sin(phi), z0, tilt[0], tilt[1], yaw])
+
+    # -- gymnasium API --------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        pose = (options or {}).get("pose")
+        pose = np.asarray(pose, dtype=float) if pose is not None else self.initial_pose()
+        self.plant.set_pose(pose)
+        self.plant.hold(2)  # let the servo take the peg's weight
+        self.controller = MHCCController(self.gains, self.controller_config)
+        self._t = 0
+        self._read()
+        return self._obs(), self._info()
+
+    def step(self, action):
+        dr = self.controller.step(self._pose, self._wrench, action, decoupled=self._dec)
+        self.plant.step(dr)
+        self._t += 1
+        self._read()
+        c = self.config
+        f = self._dec.f_dec
+        fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        mn = math.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
+        z_n = (self._dec.p_tip[2] + self._depth) / self._depth
+        reward = -c.h_z * z_n - c.h_f * fn - c.h_m * mn
+        state = self.plant.state_and_contact()
+        success = bool(state[0][2] >= self._success_l)
+        failure = ""
+        if fn > c.force_limit_n:
+            failure = "force limit"
+        elif mn > c.moment_limit_nm:
+            failure = "moment limit"
+        if failure:
+            reward -= c.failure_penalty + c.failure_penalty_per_step * (c.max_steps - self._t)
+        terminated = success or bool(failure)
+        truncated = (not terminated) and self._t >= c.max_steps
+        return self._obs(), float(reward), terminated, truncated, self._info(success, failure, state)
+
+    # -- snapshots ------------------------------------------------------------------------
+    def get_state(self) -> dict:
+        """A restorable snapshot of simulator, controller, step counter, last reading and RNG."""
+        return {
+            "plant": self.plant.get_state(),
+            "t": self._t,
+            "wrench": self._wrench.copy(),
+            "pose": self._pose.copy(),
+            "controller": copy.deepcopy((self.controller.last, self.controller.last_gains_eff)),
+            "rng": copy.deepcopy(self.np_random.bit_generator.state),
+        }
+
+    def set_state(self, snapshot: dict) -> None:
+        self.plant.set_state(snapshot["plant"])
+        self._t = snapshot["t"]
+        self._wrench = snapshot["wrench"].copy()
+        self._pose = snapshot["pose"].copy()
+        self._dec = decouple(self._pose, self._wrench, self.controller_config)
+        self.controller.last, self.controller.last_gains_eff = copy.deepcopy(snapshot["controller"])
+        self.np_random.bit_generator.state = copy.deepcopy(snapshot["rng"])

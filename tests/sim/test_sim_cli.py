@@ -1,0 +1,76 @@
+"""`refit sim probe|run|plot|tune` and `refit experiment etcl-validation`, run as the console script."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from app.presets import preset
+
+REFIT = [sys.executable, "-m", "app.cli"]
+
+
+def run(*args, check=True, timeout=300):
+    proc = subprocess.run([*REFIT, *map(str, args)], capture_output=True, text=True, timeout=timeout)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+@pytest.fixture
+def obj(tmp_path):
+    path = tmp_path / "pentagon.json"
+    path.write_text(json.dumps(preset("A", 5).assembly.to_dict()))
+    return path
+
+
+def test_probe_json(obj):
+    out = json.loads(run("sim", "probe", obj, "--json").stdout)
+    for key in ("stiffness_measured", "stiffness_fpm"):
+        assert set(out[key]) == {"x", "y", "alpha", "beta"}
+    assert out["penetration_mm_at_10n"] > 0
+    for c in ("x", "y"):
+        assert out["stiffness_measured"][c] == pytest.approx(out["stiffness_fpm"][c], rel=0.1)
+
+
+def test_run_and_plot(obj, tmp_path):
+    out = json.loads(run("sim", "run", obj, "--episodes", "2", "--seed", "4", "--json").stdout)
+    assert [e["seed"] for e in out["episodes"]] == [4, 5]
+    assert all(e["success"] for e in out["episodes"])
+    gains = tmp_path / "g.json"
+    gains.write_text(json.dumps({k: v * 0.5 for k, v in out["gains"].items()}))
+    pics = tmp_path / "pics"
+    run("sim", "plot", obj, "--out", pics, "--seed", "1", "--gains", gains)
+    for name in ("fig9_forces.png", "fig10_trajectory.png"):
+        assert (pics / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_input_is_a_readable_error(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"name": "x", "section": {"kind": "circle", "radius_mm": -1}, "depth_mm": 20}))
+    proc = run("sim", "probe", bad, check=False)
+    assert proc.returncode != 0 and "radius_mm" in proc.stderr and "Traceback" not in proc.stderr
+    proc = run("sim", "run", tmp_path / "missing.json", check=False)
+    assert proc.returncode != 0 and "does not exist" in " ".join(proc.stderr.split())  # rich wraps lines
+
+
+def test_tune_json(obj):
+    out = json.loads(run("sim", "tune", obj, "--json").stdout)
+    assert set(out["gains"]) == {"x", "y", "z", "alpha", "beta", "gamma"}
+    assert all(v > 0 for v in out["gains"].values())
+
+
+def test_etcl_validation_writes_its_group(tmp_path):
+    out = tmp_path / "etcl.json"
+    out.write_text(json.dumps({"groups": {"B": {"kept": True}}}))
+    run("experiment", "etcl-validation", "--group", "A", "--out", out)
+    data = json.loads(out.read_text())
+    assert data["groups"]["B"] == {"kept": True}
+    a = data["groups"]["A"]
+    assert a["reference"]["name"] == "A3-cuboid"
+    targets = [o for o in a["objects"] if o["role"] == "target"]
+    assert len(targets) == 4
+    assert set(a["better_law"]) == {"x", "y", "z", "alpha", "beta"}
+    proc = run("experiment", "etcl-validation", "--group", "C", "--out", out, check=False)
+    assert proc.returncode != 0 and "--group" in proc.stderr
