@@ -29,6 +29,7 @@ TRAIN_STAGES = ("train", "evaluate", "store_agent")
 #: Fraction of the whole job at which each stage starts and ends (for the progress bar).
 SPANS = {
     "etcl": (0.0, 0.02), "similarity": (0.02, 0.15), "transfer": (0.15, 0.85), "train": (0.0, 0.85),
+    "baseline": (0.85, 0.85),
     "evaluate": (0.85, 0.97), "package": (0.97, 1.0), "store_agent": (0.97, 1.0),
 }
 NEEDS_SIMILARITY = ("wdpd", "most", "least")
@@ -203,6 +204,19 @@ def run_transfer(ctx: PipelineContext, job: JobView) -> None:
     })
 
 
+def run_baseline(ctx: PipelineContext, job: JobView) -> None:
+    """Direct training on the target with the same budget and seed (the Fig. 8 comparison), on request."""
+    from app.learning.ddpg import train
+
+    target = load_object(ctx.db, job.target_object_id)
+    cfg = ddpg_config(job)
+    res = train(env_factory(job, target.to_dict(), job_gains(job)), cfg,
+                on_episode=_episode_callback(ctx, job.id, "baseline"),
+                checkpoint_dir=ctx.job_dir(job.id) / "baseline-checkpoint")
+    _set(ctx, job.id, "baseline", {"method": "direct", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
+                                   "train_wall_s": res.train_wall_s})
+
+
 def run_train(ctx: PipelineContext, job: JobView) -> None:
     """DDPG for a source controller's own object, with its gains (kind = train)."""
     from app.learning.agent import save_agent
@@ -339,22 +353,27 @@ def run_store_agent(ctx: PipelineContext, job: JobView) -> None:
 STAGE_FUNCTIONS: dict[str, Callable[[PipelineContext, JobView], None]] = {
     "etcl": run_etcl,
     "transfer": run_transfer,
+    "baseline": run_baseline,
     "train": run_train,
     "evaluate": run_evaluate,
     "package": run_package,
     "store_agent": run_store_agent,
 }
 #: The result key whose presence marks a stage done.
-DONE_KEY = {"etcl": "etcl", "similarity": "similarity", "transfer": "training", "train": "training",
+DONE_KEY = {"etcl": "etcl", "similarity": "similarity", "transfer": "training", "baseline": "baseline",
+            "train": "training",
             "evaluate": "test_episode", "package": "controller_id", "store_agent": "controller_id"}
 
 
 def stages_of(job: JobView) -> tuple[str, ...]:
     if job.kind == "train":
         return TRAIN_STAGES
+    out = list(RECONFIGURE_STAGES)
     if job.params.get("method", "wdpd") not in NEEDS_SIMILARITY:
-        return tuple(s for s in RECONFIGURE_STAGES if s != "similarity")
-    return RECONFIGURE_STAGES
+        out.remove("similarity")
+    if job.params.get("with_direct_baseline") and job.params.get("method", "wdpd") != "direct":
+        out.insert(out.index("evaluate"), "baseline")
+    return tuple(out)
 
 
 __all__ = ["PipelineInputError", "STAGE_FUNCTIONS", "DONE_KEY", "stages_of", "view", "progress"]

@@ -41,6 +41,7 @@ def test_embedded_job_with_live_events(embedded):
                    if c["name"].startswith("B")]
         job = client.post("/api/v1/reconfigurations", json={
             "target_object_id": target["id"], "source_controller_ids": sources, "episodes": 4, "eval_starts": 2,
+            "with_direct_baseline": True,
         }).raise_for_status().json()
         events = []
         with client.stream("GET", f"/api/v1/reconfigurations/{job['id']}/events", timeout=600) as resp:
@@ -54,3 +55,27 @@ def test_embedded_job_with_live_events(embedded):
         assert {e["stage"] for e in events} >= {"similarity", "transfer"}
         done = wait_for(client, job["id"])
         assert done["result"]["controller_id"]
+        assert len(done["result"]["baseline"]["returns"]) == len(done["result"]["training"]["returns"]) == 4
+        assert set(done["result"]["timings"]) >= {"etcl", "similarity", "transfer", "baseline", "evaluate", "package"}
+
+
+def test_train_a_source_controller_as_a_job(embedded):
+    """POST /controllers/{id}/train: DDPG for the controller's own object; the agent is attached to it."""
+    with embedded.client(embedded.admin_key) as client:
+        src = next(c for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
+                   if c["name"].startswith("A3"))
+        before = src["agent"]["actor"]["digest"]
+        job = client.post(f"/api/v1/controllers/{src['id']}/train", json={"episodes": 3, "seed": 11, "eval_starts": 2})
+        assert job.status_code == 202, job.text
+        done = wait_for(client, job.json()["id"], timeout=600)
+        assert done["state"] == "succeeded", done
+        assert done["kind"] == "train" and len(done["result"]["training"]["returns"]) == 3
+        after = client.get(f"/api/v1/controllers/{src['id']}").json()
+        assert after["agent"]["actor"]["digest"] != before
+        assert after["metrics"]["trained_by_job"] == done["id"]
+        r = client.get(f"/api/v1/controllers/{src['id']}/agent", params={"part": "actor"})
+        assert r.status_code == 200 and r.headers["ETag"].strip('"') == after["agent"]["actor"]["digest"]
+        bad = client.post("/api/v1/controllers/999999/train", json={"episodes": 3})
+        assert bad.status_code == 404
+        wrong = client.post(f"/api/v1/controllers/{src['id']}/train", json={"episodes": 1})
+        assert wrong.status_code == 422 and wrong.json()["errors"][0]["field"] == "episodes"
