@@ -62,18 +62,21 @@ class EnvConfig:
     #: failure when |F_dec[:3]| [N] or |F_dec[3:]| [N m] passes these
     force_limit_n: float = 50.0
     moment_limit_nm: float = 2.0
-    #: reward coefficients of eq. 11: per unit of z_n, per N, per N m
-    h_z: float = 1.0
-    h_f: float = 0.05
-    h_m: float = 1.0
+    #: reward coefficients of eq. 11: per unit of z_n, per N, per N m. Step 3 lowered h_z (1 -> 0.1) and
+    #: raised h_F (0.05 -> 0.5) and h_M (1 -> 10): with the constant feed the z term is the same for every
+    #: policy and was 97 % of the return, so no two agents differed by more than the noise (docs/method.md)
+    h_z: float = 0.1
+    h_f: float = 0.5
+    h_m: float = 10.0
     #: failure penalty: fixed part plus this much per remaining step (so that failing never pays)
     failure_penalty: float = 50.0
     failure_penalty_per_step: float = 1.0
     #: success when the true inserted length l >= L - tolerance [mm]
     success_tolerance_mm: float = 0.5
     #: initial errors, uniform in a disc: lateral radius [mm], tilt [deg]; yaw uniform in +-[deg]
-    initial_lateral_mm: float = 0.6
-    initial_tilt_deg: float = 1.0
+    #: (step 3 widened them from 0.6 mm / 1 deg: more contact to correct, still within the 1 mm chamfer)
+    initial_lateral_mm: float = 0.9
+    initial_tilt_deg: float = 3.0
     initial_yaw_deg: float = 0.5
     #: height of the peg's lowest point above the top surface at the start [mm]
     start_height_mm: float = 0.5
