@@ -9,6 +9,7 @@ lease with every heartbeat; a worker killed with SIGKILL simply stops renewing, 
 
 from __future__ import annotations
 
+import copy
 import datetime as dt
 import os
 import socket
@@ -17,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import func, or_, select, update
+from sqlalchemy.orm.attributes import flag_modified
 
 from app.registry.db import Database
 from app.registry.models import Job, utcnow
@@ -117,9 +119,11 @@ def update_result(db: Database, job_id: int, mutate: Callable[[dict[str, Any]], 
         job = s.get(Job, job_id, with_for_update=db.engine.dialect.name == "postgresql", populate_existing=True)
         if job is None:
             raise LeaseLost(f"job {job_id} no longer exists")
-        result = dict(job.result or {})
+        # a deep copy: mutating nested dicts in place would leave SQLAlchemy seeing no change
+        result = copy.deepcopy(job.result or {})
         mutate(result)
         job.result = result
+        flag_modified(job, "result")
         s.commit()
         return result
 

@@ -105,3 +105,12 @@ def test_update_result_merges_and_finish_is_final(db):
         job = s.get(Job, job_id)
         assert job.result == {"a": 1, "b": 2} and job.state == "succeeded" and job.error is None
     assert jobs.claim(db, job_id, "w1", 60) is None
+
+
+def test_update_result_persists_nested_changes(db):
+    """Mutating a nested dict in place must still reach the database."""
+    job_id = new_job(db)
+    jobs.update_result(db, job_id, lambda r: r.setdefault("timings", {}).__setitem__("a", 1.0))
+    jobs.update_result(db, job_id, lambda r: r.setdefault("timings", {}).__setitem__("b", 2.0))
+    with db.session() as s:
+        assert s.get(Job, job_id).result == {"timings": {"a": 1.0, "b": 2.0}}
