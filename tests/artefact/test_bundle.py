@@ -69,6 +69,8 @@ def test_same_agent_same_bytes(agent_dir, bundle, tmp_path):
 
 
 def test_onnx_matches_torch_on_10000_observations(agent_dir, bundle):
+    """The exported graph against the same torch module (normalisation, actor, clip), float32 both."""
+    from app.artefact.bundle import PolicyGraph
     from app.learning.agent import load_agent
 
     actor = load_agent(agent_dir).actor
@@ -77,11 +79,15 @@ def test_onnx_matches_torch_on_10000_observations(agent_dir, bundle):
     div = observation_divisors(SCALE, CFG.depth_m)
     raw = (rng.normal(size=(10_000, 12)) * div * 4).astype(np.float32)  # up to ~4 units, some beyond the clip
     got = ctrl.policy(raw)
-    normalised = np.stack([observe(r[:6], r[6:], CFG.depth_m, SCALE) for r in raw.astype(np.float64)])
     with torch.no_grad():
-        want = actor(torch.as_tensor(normalised)).numpy()
+        want = PolicyGraph(actor, div, SCALE.clip).eval()(torch.as_tensor(raw)).numpy()
     assert np.abs(got - want).max() < 1e-5
     assert np.abs(want).max() > 0.5  # the comparison exercised a non-trivial policy
+    # and the graph normalises as the environment does (`observe`, in float64 there)
+    normalised = np.stack([observe(r[:6], r[6:], CFG.depth_m, SCALE) for r in raw.astype(np.float64)])
+    with torch.no_grad():
+        via_observe = actor(torch.as_tensor(normalised)).numpy()
+    assert np.abs(got - via_observe).max() < 1e-4
 
 
 def test_runtime_step_is_the_mhcc_step(agent_dir, bundle):
