@@ -55,3 +55,24 @@ def test_cli_build_from_agent_dir(tmp_path):
     assert out.is_file() and "B5" in proc.stdout
     proc = cli("build", str(tmp_path / "nope"))
     assert proc.returncode != 0 and "JOB_OR_DIR" in proc.stderr
+
+
+def test_onnx_matches_torch_for_the_trained_agent(target_bundle):
+    """The shipped A5 policy: ONNX Runtime against the same torch graph on 10,000 observations."""
+    import numpy as np
+    import torch
+
+    from app.artefact.bundle import PolicyGraph, observation_divisors
+    from app.artefact.runtime import Controller
+    from app.control.controller import ControllerConfig, ObservationScale
+    from app.learning.agent import load_agent
+
+    ctrl = Controller.load(target_bundle)
+    cfg = ControllerConfig.from_dict(ctrl.manifest["controller"])
+    scale = ObservationScale(**ctrl.manifest["observation_scale"])
+    div = observation_divisors(scale, cfg.depth_m)
+    raw = (np.random.default_rng(7).normal(size=(10_000, 12)) * div * 4).astype(np.float32)
+    graph = PolicyGraph(load_agent(seed_agent_dir("A", 5)).actor, div, scale.clip).eval()
+    with torch.no_grad():
+        want = graph(torch.as_tensor(raw)).numpy()
+    assert np.abs(ctrl.policy(raw) - want).max() < 1e-5
