@@ -74,11 +74,16 @@ def threshold_of(final_return: float, fraction: float = 0.9) -> float:
     return final_return - (1.0 - fraction) * abs(final_return)
 
 
-def episodes_to_threshold(returns: list[float], threshold: float, window: int = 10) -> int | None:
-    """First episode (1-based) at which the moving average return reaches `threshold`; None if never."""
+def episodes_to_threshold(returns: list[float], threshold: float, window: int = 10, after: int = 0) -> int | None:
+    """First episode (1-based) at which the moving average return reaches `threshold`; None if never.
+
+    `after` > 0 counts only moving averages over `window` episodes that all come after the first
+    `after` episodes (the warm-up of uniform random actions, which can reach a lax threshold by chance).
+    """
     ma = moving_average(returns, window)
-    hits = np.nonzero(ma >= threshold)[0]
-    return int(hits[0]) + 1 if len(hits) else None
+    first = after + window - 1 if after > 0 else 0
+    hits = np.nonzero(ma[first:] >= threshold)[0]
+    return int(hits[0]) + first + 1 if len(hits) else None
 
 
 def final_return(returns: list[float], window: int = 10) -> float:

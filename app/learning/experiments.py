@@ -256,31 +256,7 @@ def fig8(cfg: ExperimentConfig) -> dict:
     jobs = [_job(cfg, f"fig8_{m}", m, s, sources, similarity=sims[s] if m in ("wdpd", "most", "least") else None)
             for m in METHODS for s in range(cfg.seeds)]
     runs = _pool_map(_transfer_job, jobs, cfg.workers, f"fig8 {cfg.group}")
-    by_method = {m: [r for r in runs if r["method"] == m] for m in METHODS}
-    curves = {m: _curve_stats(rs) for m, rs in by_method.items()}
-    direct_final = float(np.mean([final_return(r["returns"]) for r in by_method["direct"]]))
-    thr = threshold_of(direct_final)
-    summary = {}
-    for m, rs in by_method.items():
-        per_seed = [episodes_to_threshold(r["returns"], thr) for r in rs]
-        summary[m] = {
-            "episodes_to_threshold_mean_curve": episodes_to_threshold(_mean_returns(rs), thr),
-            "episodes_to_threshold_per_seed": per_seed,
-            "final_return_mean": float(np.mean([final_return(r["returns"]) for r in rs])),
-            "final_return_std": float(np.std([final_return(r["returns"]) for r in rs])),
-            "success_rate": [r["evaluation"]["success_rate"] for r in rs],
-            "mean_force_n": [r["evaluation"]["mean_force_n"] for r in rs],
-            "wall_s": [r["wall_s"] for r in rs],
-        }
-    e_direct = summary["direct"]["episodes_to_threshold_mean_curve"]
-    e_wdpd = summary["wdpd"]["episodes_to_threshold_mean_curve"]
-    headline = {
-        "threshold": thr, "direct_final_return": direct_final,
-        "episodes_direct": e_direct, "episodes_wdpd": e_wdpd,
-        "ratio_direct_over_wdpd": (e_direct / e_wdpd) if e_direct and e_wdpd else None,
-        "wdpd_final_ge_direct": summary["wdpd"]["final_return_mean"] >= direct_final,
-        "wdpd_success_rate_mean": float(np.mean(summary["wdpd"]["success_rate"])),
-    }
+    curves, summary, headline = summarise_fig8(runs, cfg.ddpg.warmup_episodes)
     data = {"group": cfg.group, "target": target, "sources": labels, "headline": headline, "summary": summary,
             "curves": curves, "similarity": sims, "runs": runs,
             "settings": {"ddpg": cfg.ddpg.as_dict(), "similarity": asdict(cfg.similarity), "seeds": cfg.seeds}}
@@ -288,6 +264,58 @@ def fig8(cfg: ExperimentConfig) -> dict:
     _plot_curves(Path(cfg.results_dir) / f"fig8_{cfg.group}.png", curves,
                  f"Fig. 8 ({cfg.group}): five methods, mean +- std over {cfg.seeds} seeds", cfg.ddpg.warmup_episodes)
     return data
+
+
+def _ratio(num: int | None, den: int | None) -> float | None:
+    return num / den if num and den else None
+
+
+def summarise_fig8(runs: list[dict], warmup: int) -> tuple[dict, dict, dict]:
+    """Curves, per-method summary and headline of fig8 from its runs (also usable on a saved fig8 JSON).
+
+    Three readings of "episodes to threshold" (trailing mean of 10): the issue's (`threshold` =
+    direct final - 10 % of |direct final|, any window), the same threshold counted only over windows after
+    the warm-up (`_after_warmup`), and the direct agent's final return itself after the warm-up
+    (`_to_direct_final`): with these rewards the random warm-up already reaches the issue's threshold.
+    """
+    by_method = {m: [r for r in runs if r["method"] == m] for m in METHODS}
+    curves = {m: _curve_stats(rs) for m, rs in by_method.items()}
+    direct_final = float(np.mean([final_return(r["returns"]) for r in by_method["direct"]]))
+    thr = threshold_of(direct_final)
+    summary = {}
+    for m, rs in by_method.items():
+        mean = _mean_returns(rs)
+        summary[m] = {
+            "episodes_to_threshold_mean_curve": episodes_to_threshold(mean, thr),
+            "episodes_to_threshold_per_seed": [episodes_to_threshold(r["returns"], thr) for r in rs],
+            "episodes_to_threshold_after_warmup_mean_curve": episodes_to_threshold(mean, thr, after=warmup),
+            "episodes_to_threshold_after_warmup_per_seed": [episodes_to_threshold(r["returns"], thr, after=warmup)
+                                                            for r in rs],
+            "episodes_to_direct_final_mean_curve": episodes_to_threshold(mean, direct_final, after=warmup),
+            "episodes_to_direct_final_per_seed": [episodes_to_threshold(r["returns"], direct_final, after=warmup)
+                                                  for r in rs],
+            "final_return_mean": float(np.mean([final_return(r["returns"]) for r in rs])),
+            "final_return_std": float(np.std([final_return(r["returns"]) for r in rs])),
+            "eval_return": [r["evaluation"]["mean_return"] for r in rs],
+            "success_rate": [r["evaluation"]["success_rate"] for r in rs],
+            "mean_force_n": [r["evaluation"]["mean_force_n"] for r in rs],
+            "wall_s": [r["wall_s"] for r in rs],
+        }
+    sd, sw = summary["direct"], summary["wdpd"]
+    headline = {
+        "threshold": thr, "direct_final_return": direct_final,
+        "episodes_direct": sd["episodes_to_threshold_mean_curve"],
+        "episodes_wdpd": sw["episodes_to_threshold_mean_curve"],
+        "ratio_direct_over_wdpd": _ratio(sd["episodes_to_threshold_mean_curve"],
+                                         sw["episodes_to_threshold_mean_curve"]),
+        "ratio_direct_over_wdpd_after_warmup": _ratio(sd["episodes_to_threshold_after_warmup_mean_curve"],
+                                                      sw["episodes_to_threshold_after_warmup_mean_curve"]),
+        "ratio_direct_over_wdpd_to_direct_final": _ratio(sd["episodes_to_direct_final_mean_curve"],
+                                                         sw["episodes_to_direct_final_mean_curve"]),
+        "wdpd_final_ge_direct": sw["final_return_mean"] >= direct_final,
+        "wdpd_success_rate_mean": float(np.mean(sw["success_rate"])),
+    }
+    return curves, summary, headline
 
 
 def _mean_returns(runs: list[dict]) -> list[float]:
