@@ -86,7 +86,7 @@ def _similarity(ctx: PipelineContext, job: stages.JobView) -> bool:
     parts = job.result.get("similarity_parts", {})
     missing = [i for i in ids if str(i) not in parts]
     if not missing:
-        stages._set(ctx, job.id, "similarity", stages.combine_similarity(job))
+        stages.set_result(ctx, job.id, "similarity", stages.combine_similarity(job))
         started = job.result.get("timings", {}).get("similarity_started_at")
         if started is not None:
             _record_timing(ctx, job.id, "similarity", time.time() - started)

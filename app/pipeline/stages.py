@@ -60,7 +60,7 @@ def progress(stage: str, fraction: float) -> float:
     return float(lo + (hi - lo) * min(max(fraction, 0.0), 1.0))
 
 
-def _set(ctx: PipelineContext, job_id: int, key: str, value: Any) -> None:
+def set_result(ctx: PipelineContext, job_id: int, key: str, value: Any) -> None:
     jobs.update_result(ctx.db, job_id, lambda r: r.__setitem__(key, value))
 
 
@@ -74,7 +74,7 @@ def run_etcl(ctx: PipelineContext, job: JobView) -> None:
     out = res.as_dict()
     for entry, src in zip(out["per_reference"], sources):
         entry["controller_id"] = src.id
-    _set(ctx, job.id, "etcl", out)
+    set_result(ctx, job.id, "etcl", out)
 
 
 def job_gains(job: JobView) -> Gains:
@@ -197,7 +197,7 @@ def run_transfer(ctx: PipelineContext, job: JobView) -> None:
         "job_id": job.id,
     }
     save_agent(out, res.train.actor, res.train.critic, record)
-    _set(ctx, job.id, "training", {
+    set_result(ctx, job.id, "training", {
         "method": method, "returns": res.train.returns, "warmup_episodes": cfg.warmup_episodes,
         "episodes": cfg.episodes, "env_steps": res.train.env_steps, "updates": res.train.updates,
         "resumed_from_episode": res.train.resumed_from, "train_wall_s": res.train.train_wall_s,
@@ -213,7 +213,7 @@ def run_baseline(ctx: PipelineContext, job: JobView) -> None:
     res = train(env_factory(job, target.to_dict(), job_gains(job)), cfg,
                 on_episode=_episode_callback(ctx, job.id, "baseline"),
                 checkpoint_dir=ctx.job_dir(job.id) / "baseline-checkpoint")
-    _set(ctx, job.id, "baseline", {"method": "direct", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
+    set_result(ctx, job.id, "baseline", {"method": "direct", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
                                    "train_wall_s": res.train_wall_s})
 
 
@@ -230,7 +230,7 @@ def run_train(ctx: PipelineContext, job: JobView) -> None:
     save_agent(ctx.job_dir(job.id) / "agent", res.actor, res.critic,
                {"method": "ddpg", "object": src.assembly.to_dict(), "gains": src.gains.as_dict(),
                 "settings": cfg.as_dict(), "episode_returns": res.returns, "job_id": job.id})
-    _set(ctx, job.id, "training", {"method": "ddpg", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
+    set_result(ctx, job.id, "training", {"method": "ddpg", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
                                    "episodes": cfg.episodes, "env_steps": res.env_steps, "updates": res.updates,
                                    "resumed_from_episode": res.resumed_from, "train_wall_s": res.train_wall_s})
 
@@ -282,8 +282,8 @@ def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
 
     evaluation = evaluate_policy(env_fn, agent.act, starts, on_start=on_start)
     evaluation["constant_gain"] = evaluate_policy(env_fn, None, min(starts, 20))
-    _set(ctx, job.id, "evaluation", evaluation)
-    _set(ctx, job.id, "test_episode", _trace(env_fn, agent.act, seed=0))
+    set_result(ctx, job.id, "evaluation", evaluation)
+    set_result(ctx, job.id, "test_episode", _trace(env_fn, agent.act, seed=0))
 
 
 # ------------------------------------------------------------------------------------- packaging
