@@ -84,7 +84,7 @@ def job_gains(job: JobView) -> Gains:
 # ------------------------------------------------------------------------------------ similarity
 
 
-def env_factory(job: JobView, assembly_dict: dict, gains: Gains):
+def env_factory(assembly_dict: dict, gains: Gains):
     from app.learning.envs import peg_in_hole
 
     return peg_in_hole(assembly_dict, gains)
@@ -117,7 +117,7 @@ def run_similarity_part(ctx: PipelineContext, job: JobView, source_id: int) -> d
     target = load_object(ctx.db, job.target_object_id)
     src = load_controller(ctx.db, source_id)
     agent = load_agent_from_store(ctx.store, src)
-    env_fn = env_factory(job, target.to_dict(), job_gains(job))
+    env_fn = env_factory(target.to_dict(), job_gains(job))
     cfg = SimilarityConfig(seed=int(job.params.get("seed", 0)))
 
     def on_progress(done: int, total: int) -> None:
@@ -187,7 +187,7 @@ def run_transfer(ctx: PipelineContext, job: JobView) -> None:
     sim = job.result.get("similarity")
     similarity = SimilarityResult.from_dict({k: v for k, v in sim.items() if k != "source_controller_ids"}) if sim else None
     cfg = ddpg_config(job)
-    env_fn = env_factory(job, target.to_dict(), job_gains(job))
+    env_fn = env_factory(target.to_dict(), job_gains(job))
     res = transfer(env_fn, sources, cfg, TransferConfig(method=method), similarity=similarity,
                    on_episode=_episode_callback(ctx, job.id, "transfer"), checkpoint_dir=ctx.job_dir(job.id) / "checkpoint")
     record = {
@@ -210,7 +210,7 @@ def run_baseline(ctx: PipelineContext, job: JobView) -> None:
 
     target = load_object(ctx.db, job.target_object_id)
     cfg = ddpg_config(job)
-    res = train(env_factory(job, target.to_dict(), job_gains(job)), cfg,
+    res = train(env_factory(target.to_dict(), job_gains(job)), cfg,
                 on_episode=_episode_callback(ctx, job.id, "baseline"),
                 checkpoint_dir=ctx.job_dir(job.id) / "baseline-checkpoint")
     set_result(ctx, job.id, "baseline", {"method": "direct", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
@@ -224,7 +224,7 @@ def run_train(ctx: PipelineContext, job: JobView) -> None:
 
     src = load_controller(ctx.db, job.params["controller_id"])
     cfg = ddpg_config(job)
-    env_fn = env_factory(job, src.assembly.to_dict(), src.gains)
+    env_fn = env_factory(src.assembly.to_dict(), src.gains)
     res = train(env_fn, cfg, on_episode=_episode_callback(ctx, job.id, "train"),
                 checkpoint_dir=ctx.job_dir(job.id) / "checkpoint")
     save_agent(ctx.job_dir(job.id) / "agent", res.actor, res.critic,
@@ -273,7 +273,7 @@ def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
         obj, gains = src.assembly.to_dict(), src.gains
     else:
         obj, gains = load_object(ctx.db, job.target_object_id).to_dict(), job_gains(job)
-    env_fn = env_factory(job, obj, gains)
+    env_fn = env_factory(obj, gains)
     starts = int(job.params.get("eval_starts", 100))
 
     def on_start(k: int, n: int) -> None:
@@ -375,5 +375,3 @@ def stages_of(job: JobView) -> tuple[str, ...]:
         out.insert(out.index("evaluate"), "baseline")
     return tuple(out)
 
-
-__all__ = ["PipelineInputError", "STAGE_FUNCTIONS", "DONE_KEY", "stages_of", "view", "progress"]
