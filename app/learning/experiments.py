@@ -230,7 +230,7 @@ def _plot_heatmap(path: Path, sim: SimilarityResult, title: str) -> None:
         for j in range(w.shape[1]):
             ax.text(j, i, f"{w[i, j]:.2f}", ha="center", va="center", color="w", fontsize=8)
     fig.colorbar(im, ax=ax)
-    ax.set_title(title)
+    ax.set_title(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -245,7 +245,7 @@ def fig7(cfg: ExperimentConfig) -> dict:
             "per_source_weights": first.reweighted("per_source").weights}
     _write(cfg, "fig7", data)
     _plot_heatmap(Path(cfg.results_dir) / f"fig7_{cfg.group}.png", first,
-                  f"Fig. 7 ({cfg.group}): WDPD weights W_i^j (seed 0, per dimension)")
+                  f"Fig. 7 ({cfg.group}): WDPD weights W_i^j\n(seed 0, per dimension)")
     return data
 
 
@@ -341,15 +341,16 @@ def fig9(cfg: ExperimentConfig) -> dict:
     from app.learning.envs import etcl_gains
 
     etcl = etcl_gains(cfg.group, target)
-    controllers: dict[str, tuple[Gains, object]] = {
-        "constant small (ETCL x0.5)": (etcl.scaled(0.5), None),
-        "constant large (ETCL x2)": (etcl.scaled(2.0), None),
+    controllers: dict[str, tuple[float, object]] = {  # gains as a multiple of ETCL's, policy
+        "constant small (ETCL x0.5)": (0.5, None),
+        "constant large (ETCL x2)": (2.0, None),
     }
     for m in ("direct", "wdpd", "equal"):
         d = Path(cfg.runs_dir) / cfg.group / f"fig8_{m}" / "seed0"
-        controllers[m] = (etcl, load_agent(d).act)
+        controllers[m] = (1.0, load_agent(d).act)
     results, traces = {}, {}
-    for name, (gains, policy) in controllers.items():
+    for name, (factor, policy) in controllers.items():
+        gains = etcl.scaled(factor)
         env_fn = peg_in_hole(obj, gains)
         results[name] = evaluate_policy(env_fn, policy, cfg.eval_starts)
         env = env_fn()
@@ -362,7 +363,7 @@ def fig9(cfg: ExperimentConfig) -> dict:
             w = np.asarray(info["contact_wrench"], float)
             tr["force"].append(w[:3].tolist())
             tr["moment"].append(w[3:].tolist())
-            tr["gain_scale"].append((1.0 + a).tolist())
+            tr["gain_scale"].append((factor * (1.0 + a)).tolist())  # K_eff / K_ETCL
             tr["tcp"].append(np.asarray(info["p"], float).tolist())
             done = term or trunc
         env.close()
@@ -373,10 +374,14 @@ def fig9(cfg: ExperimentConfig) -> dict:
         axes[0, c].plot(t, np.array(tr["force"]))
         axes[0, c].set_title(name, fontsize=8)
         axes[1, c].plot(t, np.array(tr["moment"]))
-        axes[2, c].plot(t, np.array(tr["gain_scale"]))
-    axes[0, 0].set_ylabel("F (N)")
-    axes[1, 0].set_ylabel("M (N m)")
-    axes[2, 0].set_ylabel("K_eff / K")
+        axes[2, c].plot(t, np.array(tr["gain_scale"]), label=["x", "y", "z", "alpha", "beta", "gamma"])
+        axes[2, c].set_xlabel("control step")
+    axes[0, 0].legend(["x", "y", "z"], fontsize=7)
+    axes[1, 0].legend(["x", "y", "z"], fontsize=7)
+    axes[2, 0].legend(fontsize=7, ncol=2)
+    axes[0, 0].set_ylabel("contact F (N), {A}")
+    axes[1, 0].set_ylabel("contact M (N m), {A}")
+    axes[2, 0].set_ylabel("K_eff / K_ETCL")
     fig.tight_layout()
     fig.savefig(Path(cfg.results_dir) / f"fig9_{cfg.group}.png", dpi=100)
     plt.close(fig)

@@ -15,3 +15,22 @@ def test_warmup_luck_counts_only_without_after():
     # the trailing mean of 10 reaches -12 once at most one -30 is left in it: episodes 15..24, i.e. 24
     assert episodes_to_threshold(returns, -12.0, after=10) == 24
     assert episodes_to_threshold(returns, -5.0, after=10) is None
+
+
+def test_fig8_summary_ratios_from_runs():
+    from app.learning.experiments import summarise_fig8
+    from app.learning.wdpd import METHODS
+
+    warm = [-30.0] * 10
+    fast = warm + [-10.0] * 40          # reaches -10 right after the warm-up
+    slow = warm + [-20.0] * 30 + [-10.0] * 10  # direct: reaches its final (-10) only at the end
+    runs = [{"method": m, "seed": s, "returns": slow if m == "direct" else fast,
+             "evaluation": {"success_rate": 1.0, "mean_force_n": 0.1, "mean_return": -10.0}, "wall_s": 1.0}
+            for m in METHODS for s in range(2)]
+    curves, summary, headline = summarise_fig8(runs, warmup=10)
+    assert headline["direct_final_return"] == -10.0 and headline["threshold"] == -11.0
+    assert summary["wdpd"]["episodes_to_direct_final_mean_curve"] == 20
+    assert summary["direct"]["episodes_to_direct_final_mean_curve"] == 50
+    assert headline["ratio_direct_over_wdpd_to_direct_final"] == 2.5
+    assert headline["wdpd_final_ge_direct"] and headline["wdpd_success_rate_mean"] == 1.0
+    assert len(curves["wdpd"]["mean"]) == 50
