@@ -19,7 +19,7 @@ from fastapi import APIRouter, Body, FastAPI, Request
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from app.api.deps import ReadKey, SessionDep
+from app.api.deps import PathId, ReadKey, SessionDep
 from app.api.errors import ApiError
 from app.api.routers import responses
 from app.control.drawing import section_svg
@@ -80,7 +80,7 @@ def plotly_js(request: Request) -> Response:
 
 
 @router.get("/ui/objects/{object_id}/section.svg", response_class=Response, responses=responses(404))
-def stored_section_svg(object_id: int, session: SessionDep, _: ReadKey, size_px: int = 200) -> Response:
+def stored_section_svg(object_id: PathId, session: SessionDep, _: ReadKey, size_px: int = 200) -> Response:
     """The stored object's cross-section with its centroid and the R_hat circle."""
     row = session.get(AssemblyObjectRow, object_id)
     if row is None:
