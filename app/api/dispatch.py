@@ -1,8 +1,8 @@
 """The seam between the API and the workers: a `JobDispatcher` is told the id of each new job.
 
 The API commits the job first and dispatches second, so the database is the source of truth: a
-dispatch that fails leaves a queued job that step 5's reaper re-queues. The default does nothing
-(jobs stay queued); step 5 passes a Celery dispatcher to `create_app`.
+dispatch that fails leaves a queued job that the workers' reaper sends again. The default does nothing
+(jobs stay queued: tests of the API alone); `refit serve` passes `workers.tasks.CeleryDispatcher`.
 """
 
 from __future__ import annotations
