@@ -136,12 +136,6 @@ class Controller:
         return self.mhcc.last_gains_eff
 
 
-def inspect(path: str | Path) -> dict[str, Any]:
-    """The verified manifest, for `refit artefact inspect`."""
-    manifest, _ = read_verified(path)
-    return manifest
-
-
 def load_bytes(data: bytes) -> Controller:
     """`Controller.load` for a bundle held in memory (e.g. downloaded from the registry)."""
     return Controller.load(io.BytesIO(data))  # type: ignore[arg-type]

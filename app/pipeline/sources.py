@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 
 from safetensors.torch import load as load_safetensors
@@ -84,6 +83,3 @@ def load_agent_from_store(store: ArtefactStore, src: SourceController):
     critic.eval()
     return Agent(actor=actor, critic=critic, record={"object": src.assembly.to_dict(), "gains": src.gains.as_dict()})
 
-
-def read_bytes(store: ArtefactStore, digest: str) -> io.BytesIO:
-    return io.BytesIO(store.get(digest))
