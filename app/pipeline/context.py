@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from app.registry.db import Database
@@ -34,7 +34,6 @@ class PipelineContext:
     dispatch_part: Callable[[int, int], None] = _no_dispatch
     #: torch threads per worker process; one keeps two workers on two cores from fighting
     torch_threads: int = 1
-    extra: dict = field(default_factory=dict)
 
     @classmethod
     def from_settings(cls, settings: Settings, owner: str, **kw) -> "PipelineContext":

@@ -22,7 +22,6 @@ from app.pipeline.context import PipelineContext
 from app.registry.models import Job, utcnow
 
 log = logging.getLogger("refit.pipeline")
-PARTS = jobs.PARTS
 
 
 def _configure_torch(ctx: PipelineContext) -> None:
@@ -95,7 +94,7 @@ def _similarity(ctx: PipelineContext, job: stages.JobView) -> bool:
         _record_timing(ctx, job.id, "similarity_started_at", time.time())
     with ctx.db.session() as s:
         s.execute(update(Job).where(Job.id == job.id, Job.lease_owner == ctx.owner).values(
-            lease_owner=PARTS, lease_expires_at=utcnow() + dt.timedelta(seconds=ctx.lease_s),
+            lease_owner=jobs.PARTS, lease_expires_at=utcnow() + dt.timedelta(seconds=ctx.lease_s),
             message=f"similarity: evaluating {len(missing)} of {len(ids)} sources"))
         s.commit()
     for source_id in missing:
@@ -134,7 +133,7 @@ def similarity_part(ctx: PipelineContext, job_id: int, source_id: int) -> str:
     jobs.update_result(ctx.db, job_id, add)
     if complete and complete[-1]:
         with ctx.db.session() as s:
-            s.execute(update(Job).where(Job.id == job_id, Job.lease_owner == PARTS).values(
+            s.execute(update(Job).where(Job.id == job_id, Job.lease_owner == jobs.PARTS).values(
                 lease_owner=None, lease_expires_at=None))
             s.commit()
         ctx.dispatch_advance(job_id)

@@ -173,6 +173,13 @@ def _episode_callback(ctx: PipelineContext, job_id: int, stage: str) -> Callable
     return on_episode
 
 
+def _training_record(method: str, res, cfg) -> dict:
+    """What `job.result["training"]` (and `["baseline"]`) holds of a `ddpg.TrainResult`."""
+    return {"method": method, "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
+            "episodes": cfg.episodes, "env_steps": res.env_steps, "updates": res.updates,
+            "resumed_from_episode": res.resumed_from, "train_wall_s": res.train_wall_s}
+
+
 def run_transfer(ctx: PipelineContext, job: JobView) -> None:
     """WDPD (or a baseline) from the source agents, resuming from the job's checkpoint."""
     from app.learning.agent import save_agent
@@ -187,21 +194,18 @@ def run_transfer(ctx: PipelineContext, job: JobView) -> None:
     sim = job.result.get("similarity")
     similarity = SimilarityResult.from_dict({k: v for k, v in sim.items() if k != "source_controller_ids"}) if sim else None
     cfg = ddpg_config(job)
-    env_fn = env_factory(target.to_dict(), job_gains(job))
+    gains = job_gains(job)
+    env_fn = env_factory(target.to_dict(), gains)
     res = transfer(env_fn, sources, cfg, TransferConfig(method=method), similarity=similarity,
                    on_episode=_episode_callback(ctx, job.id, "transfer"), checkpoint_dir=ctx.job_dir(job.id) / "checkpoint")
     record = {
-        "method": method, "object": target.to_dict(), "gains": job_gains(job).as_dict(), "settings": cfg.as_dict(),
+        "method": method, "object": target.to_dict(), "gains": gains.as_dict(), "settings": cfg.as_dict(),
         "sources": [n for n, _ in sources], "source_controller_ids": job.params["source_controller_ids"],
         "weights": None if res.weights is None else res.weights.tolist(), "episode_returns": res.train.returns,
         "job_id": job.id,
     }
     save_agent(out, res.train.actor, res.train.critic, record)
-    set_result(ctx, job.id, "training", {
-        "method": method, "returns": res.train.returns, "warmup_episodes": cfg.warmup_episodes,
-        "episodes": cfg.episodes, "env_steps": res.train.env_steps, "updates": res.train.updates,
-        "resumed_from_episode": res.train.resumed_from, "train_wall_s": res.train.train_wall_s,
-    })
+    set_result(ctx, job.id, "training", _training_record(method, res.train, cfg))
 
 
 def run_baseline(ctx: PipelineContext, job: JobView) -> None:
@@ -213,8 +217,7 @@ def run_baseline(ctx: PipelineContext, job: JobView) -> None:
     res = train(env_factory(target.to_dict(), job_gains(job)), cfg,
                 on_episode=_episode_callback(ctx, job.id, "baseline"),
                 checkpoint_dir=ctx.job_dir(job.id) / "baseline-checkpoint")
-    set_result(ctx, job.id, "baseline", {"method": "direct", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
-                                   "train_wall_s": res.train_wall_s})
+    set_result(ctx, job.id, "baseline", _training_record("direct", res, cfg))
 
 
 def run_train(ctx: PipelineContext, job: JobView) -> None:
@@ -230,9 +233,7 @@ def run_train(ctx: PipelineContext, job: JobView) -> None:
     save_agent(ctx.job_dir(job.id) / "agent", res.actor, res.critic,
                {"method": "ddpg", "object": src.assembly.to_dict(), "gains": src.gains.as_dict(),
                 "settings": cfg.as_dict(), "episode_returns": res.returns, "job_id": job.id})
-    set_result(ctx, job.id, "training", {"method": "ddpg", "returns": res.returns, "warmup_episodes": cfg.warmup_episodes,
-                                   "episodes": cfg.episodes, "env_steps": res.env_steps, "updates": res.updates,
-                                   "resumed_from_episode": res.resumed_from, "train_wall_s": res.train_wall_s})
+    set_result(ctx, job.id, "training", _training_record("ddpg", res, cfg))
 
 
 # ------------------------------------------------------------------------------------ evaluation
@@ -297,6 +298,13 @@ def _put_file(ctx: PipelineContext, session, path: Path, media_type: str) -> str
     return put.digest
 
 
+def _put_agent(ctx: PipelineContext, session, agent_dir: Path) -> tuple[str, str, dict]:
+    """Store the saved agent's actor and critic; return their digests and its agent.json record."""
+    actor = _put_file(ctx, session, agent_dir / "actor.safetensors", "application/vnd.safetensors")
+    critic = _put_file(ctx, session, agent_dir / "critic.safetensors", "application/vnd.safetensors")
+    return actor, critic, json.loads((agent_dir / "agent.json").read_text())
+
+
 def run_package(ctx: PipelineContext, job: JobView) -> None:
     """Build the deployable bundle, store it, and register the reconfigured controller (once)."""
     from app.artefact.bundle import build_bundle
@@ -314,16 +322,14 @@ def run_package(ctx: PipelineContext, job: JobView) -> None:
     with ctx.db.session() as s:
         existing = s.query(Controller).filter_by(parent_job_id=job.id).one_or_none()
         if existing is None:
-            actor = _put_file(ctx, s, agent_dir / "actor.safetensors", "application/vnd.safetensors")
-            critic = _put_file(ctx, s, agent_dir / "critic.safetensors", "application/vnd.safetensors")
+            actor, critic, record = _put_agent(ctx, s, agent_dir)
             bundle = _put_file(ctx, s, bundle_path, "application/zip")
             s.flush()
-            name = json.loads((agent_dir / "agent.json").read_text())["object"]["name"]
+            name = record["object"]["name"]
             existing = Controller(
                 object_id=job.target_object_id, kind="reconfigured", name=f"{name} ({lineage['method']}, job {job.id})",
                 gains=job.result["etcl"]["gains"], actor_digest=actor, critic_digest=critic, bundle_digest=bundle,
-                metrics={"evaluation": job.result.get("evaluation", {}),
-                         "network": json.loads((agent_dir / "agent.json").read_text())["network"]},
+                metrics={"evaluation": job.result.get("evaluation", {}), "network": record["network"]},
                 parent_job_id=job.id, source_controller_ids=list(job.params["source_controller_ids"]),
             )
             s.add(existing)
@@ -341,11 +347,10 @@ def run_store_agent(ctx: PipelineContext, job: JobView) -> None:
         c = s.get(Controller, job.params["controller_id"])
         if c is None:
             raise PipelineInputError(f"controller_id: controller {job.params['controller_id']} no longer exists")
-        c.actor_digest = _put_file(ctx, s, agent_dir / "actor.safetensors", "application/vnd.safetensors")
-        c.critic_digest = _put_file(ctx, s, agent_dir / "critic.safetensors", "application/vnd.safetensors")
+        c.actor_digest, c.critic_digest, record = _put_agent(ctx, s, agent_dir)
         s.flush()
         c.metrics = {**(c.metrics or {}), "evaluation": job.result.get("evaluation", {}),
-                     "network": json.loads((agent_dir / "agent.json").read_text())["network"], "trained_by_job": job.id}
+                     "network": record["network"], "trained_by_job": job.id}
         s.commit()
     jobs.update_result(ctx.db, job.id, lambda r: r.update(controller_id=job.params["controller_id"]))
 
