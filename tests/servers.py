@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -105,6 +106,13 @@ class ApiServer:
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
 
+    def diagnostics(self) -> str:
+        """The end of the server's log, after asking its worker processes for their stacks (SIGUSR1)."""
+        for pid in child_pids(self.process.pid):
+            os.kill(pid, signal.SIGUSR1)
+        time.sleep(1.0)
+        return self.log()[-8000:]
+
     def stop(self) -> None:
         self.process.terminate()
         try:
@@ -112,6 +120,26 @@ class ApiServer:
         except subprocess.TimeoutExpired:
             self.process.kill()
             self.process.wait()
+
+
+def child_pids(pid: int) -> list[int]:
+    """The live (not zombie) child processes of `pid`, read from /proc."""
+    children = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]
+        except (OSError, IndexError):
+            continue
+        if int(ppid) == pid and state != "Z":
+            children.append(int(stat.parent.name))
+    return children
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
 
 
 def start_api(database_url: str, workdir: Path, *, worker: bool = False, **env_extra: str) -> ApiServer:

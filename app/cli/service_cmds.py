@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from typing import Annotated
 
 import typer
@@ -34,22 +35,34 @@ def serve(
         settings = get_settings()
     except Exception as exc:  # pydantic ValidationError on a bad REFIT_* value
         fail(f"settings: {exc}")
+    from app.registry.migrate import prestart
     from workers.tasks import CeleryDispatcher
 
-    child = None
+    # The prestart (migrations, bootstrap key) runs here, before the embedded worker starts, so that a
+    # worker never meets a database without its tables.
+    if settings.migrate_on_start:
+        try:
+            prestart(settings)
+        except Exception as exc:  # noqa: BLE001 - an unreachable database or a failed migration
+            fail(f"prestart ({settings.sqlalchemy_url.split('@')[-1]}): {exc}")
+        settings = settings.model_copy(update={"migrate_on_start": False})
+    embedded = None
     if worker and not settings.broker_url:
-        from app.cli.worker_cmds import spawn_worker
+        from app.cli.worker_cmds import EmbeddedWorker
 
-        child = spawn_worker()
+        embedded = EmbeddedWorker().start()
+    # uvicorn shuts down on SIGTERM and then raises the signal again with the handler that was there
+    # before it: make that handler an exit, so that the `finally` below stops the embedded worker.
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         uvicorn.run(create_app(settings, dispatcher=CeleryDispatcher()), host=host, port=port, log_level=log_level)
     finally:
-        if child is not None:
-            child.terminate()
-            try:
-                child.wait(15)
-            except Exception:  # noqa: BLE001
-                child.kill()
+        if embedded is not None:
+            embedded.stop()
+
+
+def _exit_on_sigterm(signum: int, _frame: object) -> None:
+    raise SystemExit(0)
 
 
 @keys_app.command("create")

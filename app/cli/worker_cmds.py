@@ -1,23 +1,49 @@
-"""`refit worker`: a Celery worker for the configured broker (step 5).
+"""`refit worker`: a Celery worker for the configured broker (step 5), and the embedded one of `refit serve`.
 
 Workers run the solo pool (one job at a time per process, in the process itself): a stage is a
 long numeric loop, so parallelism comes from more worker processes, and a SIGKILL of the process
 is the whole story of its death (the job's lease expires and the reaper re-queues it).
+
+`kill -USR1 <worker pid>` writes every thread's Python stack to the worker's stderr: the first
+thing to look at when a worker seems stuck.
 """
 
 from __future__ import annotations
 
+import ctypes
+import faulthandler
+import logging
 import os
+import signal
 import subprocess
 import sys
+import threading
 from typing import Annotated
 
 import typer
+
+log = logging.getLogger("refit.serve")
+
+#: Set by `refit serve` for its embedded worker: the worker ends when the process of this pid does.
+PARENT_PID_ENV = "REFIT_WORKER_PARENT_PID"
+_PR_SET_PDEATHSIG = 1
 
 
 def worker_argv(name: str, loglevel: str = "INFO") -> list[str]:
     return ["worker", "--pool=solo", "--concurrency=1", f"--loglevel={loglevel}", "-n", name,
             "--without-gossip", "--without-mingle", "-Q", "refit"]
+
+
+def _end_with_parent() -> None:
+    """Ask Linux to send SIGTERM when the parent dies, even by SIGKILL (no orphaned embedded worker)."""
+    parent = os.environ.get(PARENT_PID_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM) != 0:
+        return
+    if os.getppid() != int(parent):  # the parent died before the request above took effect
+        raise SystemExit(0)
 
 
 def worker(
@@ -26,15 +52,67 @@ def worker(
 ) -> None:
     """Start a worker for REFIT_BROKER_URL (empty: the embedded filesystem broker under the data folder)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _end_with_parent()
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     from workers.celery_app import celery_app
 
     celery_app.worker_main(worker_argv(name, loglevel))
 
 
-def spawn_worker(name: str = "embedded@%h", loglevel: str = "WARNING", env: dict | None = None) -> subprocess.Popen:
-    """A worker in a child process (the embedded default of `refit serve`)."""
-    return subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--name", name, "--loglevel", loglevel],
-                            env={**os.environ, **(env or {})})
+class EmbeddedWorker:
+    """The one worker process of the embedded default, kept running beside the API.
+
+    A worker that exits while the API runs (a crash, the OOM killer, a `kill`) is started again after
+    a pause that doubles up to a minute, so jobs do not sit `queued` behind a dead worker; every exit
+    is logged with its status. `stop` ends it with SIGTERM (Celery's warm shutdown), then SIGKILL.
+    """
+
+    def __init__(self, name: str = "embedded@%h", loglevel: str = "WARNING", max_pause_s: float = 60.0):
+        self.argv = [sys.executable, "-m", "app.cli", "worker", "--name", name, "--loglevel", loglevel]
+        self.max_pause_s = max_pause_s
+        self.restarts = 0
+        self.process: subprocess.Popen | None = None
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
+        self._watcher = threading.Thread(target=self._watch, name="refit-embedded-worker", daemon=True)
+
+    def _spawn(self) -> subprocess.Popen:
+        return subprocess.Popen(self.argv, env={**os.environ, PARENT_PID_ENV: str(os.getpid())})
+
+    def start(self) -> EmbeddedWorker:
+        self.process = self._spawn()
+        self._watcher.start()
+        return self
+
+    def _watch(self) -> None:
+        pause = 1.0
+        while not self._stopping.is_set():
+            status = self.process.wait()
+            if self._stopping.is_set():
+                return
+            log.warning("embedded worker (pid %s) exited with status %s; starting another in %.0f s",
+                        self.process.pid, status, pause)
+            if self._stopping.wait(pause):
+                return
+            pause = min(2 * pause, self.max_pause_s)
+            with self._lock:
+                if self._stopping.is_set():
+                    return
+                self.process = self._spawn()
+                self.restarts += 1
+
+    def stop(self, timeout_s: float = 15.0) -> None:
+        with self._lock:
+            self._stopping.set()
+        proc = self.process
+        if proc is None or proc.poll() is not None:
+            return
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def register(app: typer.Typer) -> None:

@@ -155,8 +155,9 @@ def start_cluster(database_url: str, broker_url: str, workdir: Path, workers: in
 
 
 def wait_for(client: httpx.Client, job_id: int, states=("succeeded", "failed", "cancelled"), timeout: float = 600,
-             until=None) -> dict:
-    """Poll a job until it reaches one of `states` (or `until(job)` holds)."""
+             until=None, logs=None) -> dict:
+    """Poll a job until it reaches one of `states` (or `until(job)` holds); on a timeout the failure
+    shows `logs()` (e.g. `ApiServer.diagnostics`) as well."""
     deadline = time.monotonic() + timeout
     job = {}
     while time.monotonic() < deadline:
@@ -164,4 +165,4 @@ def wait_for(client: httpx.Client, job_id: int, states=("succeeded", "failed", "
         if job["state"] in states or (until is not None and until(job)):
             return job
         time.sleep(0.5)
-    raise AssertionError(f"job {job_id} did not get there in {timeout} s: {job}")
+    raise AssertionError(f"job {job_id} did not get there in {timeout} s: {job}" + (f"\n{logs()}" if logs else ""))

@@ -57,7 +57,7 @@ def test_submit_wait_download(cluster, group_a):
     with cluster.client() as client:
         job = submit(client, group_a)
         assert job["state"] == "queued"
-        done = wait_for(client, job["id"], timeout=600)
+        done = wait_for(client, job["id"], timeout=600, logs=cluster.logs)
         assert done["state"] == "succeeded", (done, cluster.logs())
         result = done["result"]
         for key in ("etcl", "similarity", "training", "evaluation", "test_episode", "controller_id", "artefact"):
@@ -78,7 +78,7 @@ def test_similarity_parts_ran_on_both_workers(cluster, group_a):
     """One message per source: with two workers both take parts (the logs name the task per worker)."""
     with cluster.client() as client:
         job = submit(client, group_a, seed=1)
-        assert wait_for(client, job["id"])["state"] == "succeeded"
+        assert wait_for(client, job["id"], logs=cluster.logs)["state"] == "succeeded"
     busy = [w for w in cluster.workers if "refit.similarity_part" in w.log()]
     assert len(busy) == 2, cluster.logs()
 
@@ -90,20 +90,20 @@ def test_same_idempotency_key_one_job(cluster, group_a):
         assert first["id"] == again["id"]
         jobs = client.get("/api/v1/reconfigurations", params={"limit": 100}).json()["items"]
         assert sum(1 for j in jobs if j["params"].get("seed") == 7) == 1
-        assert wait_for(client, first["id"])["state"] == "succeeded"
+        assert wait_for(client, first["id"], logs=cluster.logs)["state"] == "succeeded"
 
 
 def test_worker_killed_mid_transfer_resumes_from_checkpoint(cluster, group_a):
     with cluster.client() as client:
         job = submit(client, group_a, episodes=30, seed=2)
         # past the first checkpoint (every 10 episodes), well before the end
-        running = wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 13)
+        running = wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 13, logs=cluster.logs)
         assert running["stage"] == "transfer"
         for w in cluster.workers:
             if w.process.poll() is None:
                 w.kill()
         replacement = cluster.start_worker("after-kill")
-        done = wait_for(client, job["id"], timeout=600)
+        done = wait_for(client, job["id"], timeout=600, logs=cluster.logs)
         assert done["state"] == "succeeded", (done, cluster.logs())
         assert done["result"]["training"]["resumed_from_episode"] >= 10
         assert done["attempts"] >= 2
@@ -117,13 +117,13 @@ def test_worker_killed_mid_transfer_resumes_from_checkpoint(cluster, group_a):
 def test_redis_restart_while_a_job_runs(cluster, group_a, redis_server):
     with cluster.client() as client:
         job = submit(client, group_a, episodes=20, seed=3)
-        wait_for(client, job["id"], until=lambda j: j["state"] == "running")
+        wait_for(client, job["id"], until=lambda j: j["state"] == "running", logs=cluster.logs)
         redis_server.restart(down_s=3)
-        done = wait_for(client, job["id"], timeout=600)
+        done = wait_for(client, job["id"], timeout=600, logs=cluster.logs)
         assert done["state"] == "succeeded", (done, cluster.logs())
         # and the cluster still takes new work after the restart
         after = submit(client, group_a, episodes=2, seed=4)
-        assert wait_for(client, after["id"])["state"] == "succeeded"
+        assert wait_for(client, after["id"], logs=cluster.logs)["state"] == "succeeded"
 
 
 def test_a_failing_simulation_fails_the_job_and_the_worker_goes_on(cluster, group_a):
@@ -134,20 +134,20 @@ def test_a_failing_simulation_fails_the_job_and_the_worker_goes_on(cluster, grou
         bad = client.post("/api/v1/reconfigurations", json={
             "target_object_id": obj["id"], "source_controller_ids": group_a["sources"], "method": "direct",
             "episodes": 2, "seed": 0, "eval_starts": 1}).raise_for_status().json()
-        failed = wait_for(client, bad["id"])
+        failed = wait_for(client, bad["id"], logs=cluster.logs)
         assert failed["state"] == "failed" and failed["error"], failed
         assert "Traceback" not in failed["error"] and "corner too sharp" in failed["error"]
         good = submit(client, group_a, episodes=2, seed=5)
-        assert wait_for(client, good["id"])["state"] == "succeeded"
+        assert wait_for(client, good["id"], logs=cluster.logs)["state"] == "succeeded"
 
 
 def test_cancel_stops_at_the_next_episode(cluster, group_a):
     with cluster.client() as client:
         job = submit(client, group_a, episodes=200, seed=6, method="direct")
-        wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 2)
+        wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 2, logs=cluster.logs)
         assert client.post(f"/api/v1/reconfigurations/{job['id']}/cancel").status_code == 202
         t0 = time.monotonic()
-        done = wait_for(client, job["id"], timeout=120)
+        done = wait_for(client, job["id"], timeout=120, logs=cluster.logs)
         assert done["state"] == "cancelled"
         assert time.monotonic() - t0 < 60
         assert done["result"]["live"]["episode"] < 200

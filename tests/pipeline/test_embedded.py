@@ -4,14 +4,17 @@ the filesystem broker, on SQLite; no Redis, no PostgreSQL. Also the job's server
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
 from app.presets import preset
 from pipeline.cluster import FAST_LEASES, REPO, wait_for
-from servers import start_api
+from servers import child_pids, pid_alive, start_api
 
 pytestmark = pytest.mark.slow
 
@@ -22,8 +25,6 @@ def embedded(tmp_path_factory):
     url = f"sqlite:///{workdir / 'refit.sqlite3'}"
     api = start_api(url, workdir, worker=True, REFIT_BROKER_URL="", **FAST_LEASES)
     env = {"REFIT_DATABASE_URL": url, "REFIT_STORE_DIR": str(api.store_dir), "REFIT_DATA_DIR": str(workdir / "data")}
-    import os
-
     loaded = subprocess.run([sys.executable, "-m", "app.cli", "seed", "load"], env={**os.environ, **env}, cwd=REPO,
                             capture_output=True, text=True, timeout=300)
     assert loaded.returncode == 0, loaded.stderr
@@ -44,16 +45,17 @@ def test_embedded_job_with_live_events(embedded):
             "with_direct_baseline": True,
         }).raise_for_status().json()
         events = []
-        with client.stream("GET", f"/api/v1/reconfigurations/{job['id']}/events", timeout=600) as resp:
+        with client.stream("GET", f"/api/v1/reconfigurations/{job['id']}/events", params={"max_seconds": 600},
+                           timeout=60) as resp:
             assert resp.status_code == 200 and resp.headers["content-type"].startswith("text/event-stream")
             for line in resp.iter_lines():
                 if line.startswith("data: "):
                     events.append(json.loads(line[6:]))
-        assert events[-1]["state"] == "succeeded", events[-1]
+        assert events[-1]["state"] == "succeeded", f"{events[-1]}\n{embedded.diagnostics()}"
         progress = [e["progress"] for e in events]
         assert progress == sorted(progress) and len(events) >= 3
         assert {e["stage"] for e in events} >= {"similarity", "transfer"}
-        done = wait_for(client, job["id"])
+        done = wait_for(client, job["id"], logs=embedded.diagnostics)
         assert done["result"]["controller_id"]
         assert len(done["result"]["baseline"]["returns"]) == len(done["result"]["training"]["returns"]) == 4
         assert set(done["result"]["timings"]) >= {"etcl", "similarity", "transfer", "baseline", "evaluate", "package"}
@@ -67,7 +69,7 @@ def test_train_a_source_controller_as_a_job(embedded):
         before = src["agent"]["actor"]["digest"]
         job = client.post(f"/api/v1/controllers/{src['id']}/train", json={"episodes": 3, "seed": 11, "eval_starts": 2})
         assert job.status_code == 202, job.text
-        done = wait_for(client, job.json()["id"], timeout=600)
+        done = wait_for(client, job.json()["id"], timeout=600, logs=embedded.diagnostics)
         assert done["state"] == "succeeded", done
         assert done["kind"] == "train" and len(done["result"]["training"]["returns"]) == 3
         after = client.get(f"/api/v1/controllers/{src['id']}").json()
@@ -79,3 +81,41 @@ def test_train_a_source_controller_as_a_job(embedded):
         assert bad.status_code == 404
         wrong = client.post(f"/api/v1/controllers/{src['id']}/train", json={"episodes": 1})
         assert wrong.status_code == 422 and wrong.json()["errors"][0]["field"] == "episodes"
+
+
+def _wait(condition, timeout: float = 30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.2)
+    return condition()
+
+
+def test_a_dead_embedded_worker_is_replaced_and_jobs_go_on(embedded):
+    """`refit serve` starts a new worker when its worker dies (here by SIGKILL); the next job runs on it."""
+    (first,) = _wait(lambda: child_pids(embedded.process.pid))
+    os.kill(first, signal.SIGKILL)
+    replacement = _wait(lambda: [p for p in child_pids(embedded.process.pid) if p != first])
+    assert replacement, embedded.log()[-3000:]
+    assert f"embedded worker (pid {first}) exited with status -9" in embedded.log()
+    with embedded.client(embedded.admin_key) as client:
+        src = next(c for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
+                   if c["name"].startswith("A1"))
+        job = client.post(f"/api/v1/controllers/{src['id']}/train", json={"episodes": 2, "seed": 3, "eval_starts": 1})
+        done = wait_for(client, job.raise_for_status().json()["id"], timeout=300, logs=embedded.diagnostics)
+        assert done["state"] == "succeeded", done
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
+def test_the_embedded_worker_ends_with_serve(tmp_path, how):
+    """No orphan: the worker goes when `refit serve` goes, also when serve is killed and cannot clean up."""
+    api = start_api(f"sqlite:///{tmp_path / 'refit.sqlite3'}", tmp_path, worker=True, REFIT_BROKER_URL="")
+    try:
+        (worker,) = _wait(lambda: child_pids(api.process.pid))
+        api.process.send_signal(how)
+        assert api.process.wait(30) == (0 if how == signal.SIGTERM else -signal.SIGKILL)
+        assert _wait(lambda: not pid_alive(worker)), f"worker {worker} outlived serve:\n{api.log()[-3000:]}"
+    finally:
+        api.stop()
