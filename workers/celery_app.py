@@ -1,8 +1,9 @@
 """The Celery app, configured from `app.settings.Settings`.
 
 Production: REFIT_BROKER_URL=redis://... . Embedded default (REFIT_BROKER_URL empty): kombu's
-filesystem transport under `<data_dir>/broker`, a real broker that needs no server and works
-across the processes of one machine (the API and its worker).
+filesystem transport under `<data_dir>/broker`, with atomic message files (workers/broker.py), a
+real broker that needs no server and works across the processes of one machine (the API and its
+worker).
 
 Reliability settings (issue 6): JSON only; late acknowledgement and reject-on-worker-lost, so a
 message whose worker died is delivered again; prefetch of one, so a long stage does not hold
@@ -20,6 +21,10 @@ from app.settings import Settings, get_settings
 
 #: Longest stage we plan for (a full WDPD transfer at large budgets), with margin.
 VISIBILITY_TIMEOUT_S = 6 * 3600
+
+
+#: The embedded broker's transport class.
+EMBEDDED_TRANSPORT = "workers.broker:Transport"
 
 
 def broker_config(settings: Settings) -> tuple[str, dict]:
@@ -43,6 +48,7 @@ def make_celery(settings: Settings | None = None) -> Celery:
     url, options = broker_config(settings)
     app = Celery("refit", broker=url, include=["workers.tasks"])
     app.conf.update(
+        broker_transport=None if settings.broker_url else EMBEDDED_TRANSPORT,
         task_serializer="json",
         result_serializer="json",
         accept_content=["json"],

@@ -1,0 +1,88 @@
+"""The embedded broker (workers/broker.py): atomic message files, and a worker that outlives a bad one."""
+
+from __future__ import annotations
+
+import os
+import queue
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+from kombu import Connection
+
+from pipeline.cluster import REPO
+from servers import pid_alive
+from workers.celery_app import EMBEDDED_TRANSPORT
+
+
+def _queue_name() -> str:
+    # kombu keeps declared exchanges per process, not per folder: a fresh name per test keeps one
+    # test's bindings out of the next one's folder
+    return f"q{uuid.uuid4().hex[:8]}"
+
+
+def _connection(folder) -> Connection:
+    (folder / "control").mkdir(parents=True, exist_ok=True)
+    return Connection("filesystem://", transport=EMBEDDED_TRANSPORT, transport_options={
+        "data_folder_in": str(folder), "data_folder_out": str(folder), "control_folder": str(folder / "control"),
+        "store_processed": False})
+
+
+def test_a_message_is_invisible_until_it_is_whole(tmp_path, monkeypatch):
+    """While the payload is being written (at its fsync) a consumer finds nothing; afterwards, the message."""
+    name = _queue_name()
+    with _connection(tmp_path) as producer_conn, _connection(tmp_path) as consumer_conn:
+        inbox = consumer_conn.SimpleQueue(name)
+        seen_mid_write = []
+        real_fsync = os.fsync
+
+        def fsync_and_look(fd: int) -> None:
+            real_fsync(fd)
+            try:
+                seen_mid_write.append(inbox.get(block=False).payload)
+            except queue.Empty:
+                seen_mid_write.append(None)
+
+        monkeypatch.setattr(os, "fsync", fsync_and_look)
+        producer_conn.SimpleQueue(name).put({"job_id": 7})
+        monkeypatch.setattr(os, "fsync", real_fsync)
+        assert seen_mid_write == [None]
+        assert inbox.get(timeout=1).payload == {"job_id": 7}
+        assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+
+
+def test_an_unreadable_message_is_dropped_and_the_next_one_delivered(tmp_path):
+    name = _queue_name()
+    with _connection(tmp_path) as conn:
+        inbox = conn.SimpleQueue(name)
+        (tmp_path / f"0_truncated.{name}.msg").write_bytes(b'{"body": "eyJ')  # sorts before any new message
+        inbox.put({"job_id": 8})
+        assert inbox.get(timeout=1).payload == {"job_id": 8}
+        assert not list(tmp_path.glob(f"*.{name}.msg"))
+
+
+@pytest.mark.slow
+def test_a_worker_outlives_an_empty_message_file(tmp_path):
+    """kombu's own transport ends the worker process on this file (JSONDecodeError); ours logs and goes on."""
+    env = {**os.environ, "REFIT_DATABASE_URL": f"sqlite:///{tmp_path / 'refit.sqlite3'}", "REFIT_BROKER_URL": "",
+           "REFIT_DATA_DIR": str(tmp_path / "data"), "REFIT_STORE_DIR": str(tmp_path / "store")}
+    subprocess.run([sys.executable, "-m", "app.cli", "db", "upgrade"], env=env, cwd=REPO, check=True, capture_output=True)
+    log_path = tmp_path / "worker.log"
+    with open(log_path, "wb") as log:
+        worker = subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--name", "t@%h", "--loglevel", "INFO"],
+                                  env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        while "ready" not in log_path.read_text(errors="replace") and time.monotonic() < deadline:
+            time.sleep(0.2)
+        (tmp_path / "data" / "broker" / "queue" / "1_empty.refit.msg").write_bytes(b"")
+        deadline = time.monotonic() + 15
+        while "dropped an unreadable message" not in log_path.read_text(errors="replace") and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert "dropped an unreadable message of queue refit" in log_path.read_text(errors="replace")
+        assert pid_alive(worker.pid), log_path.read_text(errors="replace")[-3000:]
+    finally:
+        worker.terminate()
+        worker.wait(30)
