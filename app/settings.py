@@ -40,6 +40,9 @@ class Settings(BaseSettings):
     queued_redispatch_s: float = Field(
         300.0, ge=5, description="A job still queued this long after its last update has its message sent again."
     )
+    worker_stale_s: float = Field(
+        60.0, ge=1, description="A worker not seen for this long is listed as gone (workers write every reaper round)."
+    )
 
     @field_validator("bootstrap_api_key")
     @classmethod

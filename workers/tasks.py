@@ -2,7 +2,8 @@
 
 Transient errors (the database or Redis briefly unreachable) are retried with exponential backoff;
 any other error ends the job `failed` with a readable message and the worker takes the next job.
-Each worker process also runs a reaper thread that re-queues jobs whose lease expired.
+Each worker process also runs a reaper thread that re-queues jobs whose lease expired and, every
+round, writes the worker's presence row (app/pipeline/presence.py).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from celery import signals
 from kombu.exceptions import OperationalError as KombuOperationalError
 from sqlalchemy.exc import DBAPIError, OperationalError
 
-from app.pipeline import jobs, runner
+from app.pipeline import jobs, presence, runner
 from app.pipeline.context import PipelineContext
 from app.settings import get_settings
 from workers.celery_app import celery_app
@@ -27,6 +28,8 @@ RETRY = {"autoretry_for": TRANSIENT, "retry_backoff": 2, "retry_backoff_max": 12
 
 _ctx: PipelineContext | None = None
 _owner = jobs.worker_identity()
+#: The Celery node name (set when the worker is ready) and the job its task works on now.
+_node = {"name": _owner, "job_id": None}
 
 
 def context() -> PipelineContext:
@@ -58,20 +61,26 @@ class JobTask(celery_app.Task):
 
 @celery_app.task(name="refit.advance", bind=True, base=JobTask, **RETRY)
 def advance_task(self, job_id: int) -> str:
+    _node["job_id"] = job_id
     try:
         return runner.advance(context(), job_id)
     except Exception as exc:  # noqa: BLE001 - the job records it
         _fail_unless_transient(job_id, exc)
         return "failed"
+    finally:
+        _node["job_id"] = None
 
 
 @celery_app.task(name="refit.similarity_part", bind=True, base=JobTask, **RETRY)
 def similarity_part_task(self, job_id: int, source_id: int) -> str:
+    _node["job_id"] = job_id
     try:
         return runner.similarity_part(context(), job_id, source_id)
     except Exception as exc:  # noqa: BLE001
         _fail_unless_transient(job_id, exc)
         return "failed"
+    finally:
+        _node["job_id"] = None
 
 
 class CeleryDispatcher:
@@ -83,23 +92,34 @@ class CeleryDispatcher:
 
 def _reaper_loop(stop: threading.Event) -> None:
     interval = get_settings().reaper_interval_s
-    while not stop.wait(interval):
+    while True:
         try:
+            presence.beat(context().db, _owner, _node["name"], _node["job_id"])
             requeued = runner.reap(context())
             if requeued:
                 log.warning("reaper re-queued jobs %s", requeued)
         except Exception:  # noqa: BLE001 - keep reaping; the next round may reach the database
             log.exception("reaper round failed")
+        if stop.wait(interval):
+            return
 
 
 _stop_reaper = threading.Event()
+_reaper = threading.Thread(target=_reaper_loop, args=(_stop_reaper,), name="refit-reaper", daemon=True)
 
 
 @signals.worker_ready.connect
-def _start_reaper(**_kw) -> None:
-    threading.Thread(target=_reaper_loop, args=(_stop_reaper,), name="refit-reaper", daemon=True).start()
+def _start_reaper(sender=None, **_kw) -> None:  # noqa: ANN001 - Celery's consumer
+    _node["name"] = getattr(sender, "hostname", None) or _owner
+    _reaper.start()
 
 
 @signals.worker_shutdown.connect
 def _stop(**_kw) -> None:
     _stop_reaper.set()
+    if _reaper.is_alive():
+        _reaper.join(10)  # so that its last beat cannot come after the row is gone
+    try:
+        presence.forget(context().db, _owner)
+    except Exception:  # noqa: BLE001 - the row goes stale instead
+        log.warning("could not remove this worker's presence row", exc_info=True)

@@ -15,7 +15,7 @@ from app.api.dispatch import JobDispatcher, NoopDispatcher
 from app.api.errors import install_error_handlers
 from app.api.limits import BodySizeLimit
 from app.api.metrics import Metrics, MetricsMiddleware
-from app.api.routers import controllers, health, jobs, keys, objects, reconfigurations
+from app.api.routers import controllers, health, jobs, keys, objects, reconfigurations, workers
 from app.api.schemas import ControllerCreate
 from app.registry.db import Database
 from app.registry.store import LocalArtefactStore
@@ -53,7 +53,7 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
     app.state.metrics = Metrics(db)
 
     install_error_handlers(app)
-    for module in (objects, controllers, reconfigurations, jobs, keys, health):
+    for module in (objects, controllers, reconfigurations, jobs, keys, workers, health):
         app.include_router(module.router)
     mount_web(app)  # the dashboard (step 7): pages at /, assets at /static
 

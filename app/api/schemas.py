@@ -196,3 +196,21 @@ class Health(BaseModel):
     status: Literal["ok", "unavailable"]
     database: str
     store: str
+
+
+class WorkerOut(BaseModel):
+    identity: str = Field(description="host:pid:nonce; the same text is a job's lease owner while it runs there.")
+    name: str = Field(description="Celery node name.")
+    hostname: str
+    pid: int
+    job_id: int | None = Field(description="The job it works on now, if any.")
+    started_at: dt.datetime
+    last_seen_at: dt.datetime
+    seen_s_ago: float
+    alive: bool = Field(description="Seen within `stale_after_s`.")
+
+
+class Workers(BaseModel):
+    alive: int = Field(description="How many workers are alive: with none, queued jobs wait.")
+    stale_after_s: float
+    items: list[WorkerOut]

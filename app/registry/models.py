@@ -145,3 +145,20 @@ class IdempotencyRecord(Base):
     response_body: Mapped[dict[str, Any]]
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
+
+
+class WorkerPresence(Base):
+    """A worker process that is, or was lately, alive: it writes this row every reaper round.
+
+    The dashboard and `GET /api/v1/workers` read it, so that a queued job with no worker to run it is
+    seen as such. A worker deletes its row when it shuts down; a killed one just stops refreshing it.
+    """
+
+    __tablename__ = "workers"
+    identity: Mapped[str] = mapped_column(String(120), primary_key=True, doc="host:pid:nonce, as in jobs.lease_owner.")
+    name: Mapped[str] = mapped_column(String(200), doc="Celery node name, e.g. embedded@host.")
+    hostname: Mapped[str] = mapped_column(String(200))
+    pid: Mapped[int] = mapped_column(Integer)
+    job_id: Mapped[int | None] = mapped_column(Integer, nullable=True, doc="The job its task works on now, if any.")
+    started_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    last_seen_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)

@@ -33,6 +33,14 @@ def test_no_key_is_401_and_short_scope_is_403(api_server, keys):
         assert writer.post("/api/v1/keys", json={"scope": "read"}).status_code == 403
 
 
+def test_workers_need_a_key_and_none_run_beside_a_bare_api(api_server, keys):
+    with api_server.client() as anon:
+        assert anon.get("/api/v1/workers").status_code == 401
+    with api_server.client(keys["read"]) as reader:
+        listed = reader.get("/api/v1/workers").json()
+    assert listed["alive"] == 0 and listed["stale_after_s"] > 0  # this server was started with --no-worker
+
+
 def test_revoked_key_is_refused(api_server):
     with api_server.client(api_server.admin_key) as admin:
         created = admin.post("/api/v1/keys", json={"scope": "read", "label": "to revoke"}).json()

@@ -68,6 +68,7 @@ def test_start_a_small_reconfiguration_and_watch_it_until_done(browser, embedded
         page.locator('.card[data-object-name="ui-hexagon"]').wait_for()
 
         page.goto(f"{server.base_url}/#/jobs")
+        expect(page.locator("#workers .worker")).to_have_count(1, timeout=60_000)  # the embedded worker, alive
         page.select_option("#job-target", label=page.locator("#job-target option", has_text="ui-hexagon").inner_text())
         boxes = page.locator("#job-form input[name=source]")
         for i in range(boxes.count()):
@@ -86,6 +87,7 @@ def test_start_a_small_reconfiguration_and_watch_it_until_done(browser, embedded
                 job = c.get(f"/api/v1/reconfigurations/{job_id}").json()
             pytest.fail(f"job {job_id} never started in embedded mode (state {job['state']!r}, stage {job['stage']!r}); "
                         f"server log:\n{server.log()[-3000:]}")
+        expect(page.locator("#no-jobs")).to_have_count(0)  # the list is no longer empty
         screenshot(page, "jobs-running")
         expect(row).to_have_attribute("data-state", "succeeded", timeout=540_000)
         assert row.locator("progress").get_attribute("value") == "100"

@@ -49,6 +49,8 @@ def test_page_loads_with_a_read_key_and_no_console_errors(browser, web_server, s
             expect(page.locator(".card .section svg polygon")).to_have_count(len(seeded.object_ids))
             assert page.locator(".card .section svg circle").count() == 2 * len(seeded.object_ids)
             assert page.locator(".card", has_text="A5-pentagon").locator("text=R_hat").count() >= 1
+        if name == "jobs":  # this server runs no worker: the page says that queued jobs will wait
+            expect(page.locator("#workers .notice.error")).to_contain_text("No worker is alive")
         page.wait_for_load_state("networkidle")
         screenshot(page, name)
         _assert_clean(log)

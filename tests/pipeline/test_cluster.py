@@ -83,6 +83,13 @@ def test_similarity_parts_ran_on_both_workers(cluster, group_a):
     assert len(busy) == 2, cluster.logs()
 
 
+def test_every_worker_is_listed_alive(cluster):
+    with cluster.client() as client:
+        listed = client.get("/api/v1/workers").raise_for_status().json()
+    alive = sorted(w["name"].split("@")[0] for w in listed["items"] if w["alive"])
+    assert alive[:2] == ["w0", "w1"] and listed["alive"] >= 2, listed
+
+
 def test_same_idempotency_key_one_job(cluster, group_a):
     with cluster.client() as client:
         first = submit(client, group_a, key="idem-cluster-1", episodes=2, seed=7)

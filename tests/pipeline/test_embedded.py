@@ -96,11 +96,17 @@ def _wait(condition, timeout: float = 30.0):
 def test_a_dead_embedded_worker_is_replaced_and_jobs_go_on(embedded):
     """`refit serve` starts a new worker when its worker dies (here by SIGKILL); the next job runs on it."""
     (first,) = _wait(lambda: child_pids(embedded.process.pid))
-    os.kill(first, signal.SIGKILL)
-    replacement = _wait(lambda: [p for p in child_pids(embedded.process.pid) if p != first])
-    assert replacement, embedded.log()[-3000:]
-    assert f"embedded worker (pid {first}) exited with status -9" in embedded.log()
     with embedded.client(embedded.admin_key) as client:
+        def workers() -> dict[int, bool]:
+            return {w["pid"]: w["alive"] for w in client.get("/api/v1/workers").raise_for_status().json()["items"]}
+
+        assert _wait(lambda: workers().get(first)), workers()  # the live worker is listed
+        os.kill(first, signal.SIGKILL)
+        replacement = _wait(lambda: [p for p in child_pids(embedded.process.pid) if p != first])
+        assert replacement, embedded.log()[-3000:]
+        assert f"embedded worker (pid {first}) exited with status -9" in embedded.log()
+        # the new one is listed alive; the killed one, no longer refreshing its row, goes stale (5 s here)
+        assert _wait(lambda: workers().get(replacement[0]) and workers().get(first) is False), workers()
         src = next(c for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
                    if c["name"].startswith("A1"))
         job = client.post(f"/api/v1/controllers/{src['id']}/train", json={"episodes": 2, "seed": 3, "eval_starts": 1})

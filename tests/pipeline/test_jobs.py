@@ -114,3 +114,27 @@ def test_update_result_persists_nested_changes(db):
     jobs.update_result(db, job_id, lambda r: r.setdefault("timings", {}).__setitem__("b", 2.0))
     with db.session() as s:
         assert s.get(Job, job_id).result == {"timings": {"a": 1.0, "b": 2.0}}
+
+
+def test_worker_presence_rows(db):
+    """One row per worker, refreshed by each beat; alive until `stale_s`; gone on forget or after a day."""
+    from app.pipeline import presence
+    from app.registry.models import WorkerPresence
+
+    presence.beat(db, "h:1:a", "w1@h", None)
+    presence.beat(db, "h:1:a", "w1@h", 7)
+    presence.beat(db, "h:2:b", "w2@h", None)
+    with db.session() as s:
+        listed = presence.workers(s, stale_s=60)
+    assert [(w["identity"], w["job_id"], w["alive"]) for w in sorted(listed, key=lambda w: w["identity"])] == [
+        ("h:1:a", 7, True), ("h:2:b", None, True)]
+    with db.session() as s:
+        s.get(WorkerPresence, "h:2:b").last_seen_at = utcnow() - dt.timedelta(seconds=90)
+        s.commit()
+        assert {w["identity"]: w["alive"] for w in presence.workers(s, stale_s=60)} == {"h:1:a": True, "h:2:b": False}
+        s.get(WorkerPresence, "h:2:b").last_seen_at = utcnow() - dt.timedelta(days=2)
+        s.commit()
+    presence.beat(db, "h:1:a", "w1@h", None)  # any beat drops rows of workers gone for a day
+    presence.forget(db, "h:1:a")
+    with db.session() as s:
+        assert presence.workers(s, stale_s=60) == []

@@ -21,9 +21,25 @@ export function progressCell(job) {
   return h("span", {}, h("progress", { max: 100, value: pct }), ` ${pct}%`);
 }
 
+const WORKERS_POLL_MS = 5000;
+
+/** Who runs the jobs: the live workers, or a warning that queued jobs will wait for one. */
+export function workersPanel(workers) {
+  const live = workers.items.filter((w) => w.alive);
+  if (!live.length) {
+    const warning = notice("error", `No worker is alive (none seen in the last ${workers.stale_after_s} s): queued jobs wait until one starts: `);
+    warning.append(h("code", {}, "refit worker"), ", or ", h("code", {}, "refit serve"), " with the embedded broker.");
+    return h("div", { id: "workers" }, warning);
+  }
+  return h("p", { id: "workers", class: "muted" }, `Workers alive: ${live.length} — `,
+    live.map((w, i) => h("span", { class: "worker", "data-worker": w.name },
+      `${i ? ", " : ""}${w.name}${w.job_id ? ` (job #${w.job_id})` : ""}`)));
+}
+
 export async function renderJobs(view) {
-  const [jobs, objects, controllers] = await Promise.all([
+  const [jobs, objects, controllers, workers] = await Promise.all([
     listAll("/api/v1/reconfigurations"), listAll("/api/v1/objects"), listAll("/api/v1/controllers", { kind: "source" }),
+    api("/api/v1/workers"),
   ]);
   const objName = Object.fromEntries(objects.map((o) => [o.id, o.name]));
   const stops = [];
@@ -44,9 +60,19 @@ export async function renderJobs(view) {
       h("td", {}, TERMINAL.has(job.state) ? "" : cancelButton(job)));
     const old = rows.get(job.id);
     if (old) old.replaceWith(tr); else tbody.prepend(tr);
+    view.querySelector("#no-jobs")?.remove();  // the first job, submitted from this page
     rows.set(job.id, tr);
   };
   jobs.forEach(drawRow);
+  let panel = workersPanel(workers);
+  const refreshWorkers = setInterval(async () => {
+    try {
+      const fresh = workersPanel(await api("/api/v1/workers"));
+      panel.replaceWith(fresh);
+      panel = fresh;
+    } catch { /* the next round tries again */ }
+  }, WORKERS_POLL_MS);
+  stops.push(() => clearInterval(refreshWorkers));
   const follow = (job) => { if (!TERMINAL.has(job.state)) stops.push(followJob(job.id, drawRow)); };
   jobs.forEach(follow);
 
@@ -55,6 +81,7 @@ export async function renderJobs(view) {
     tbody);
   view.replaceChildren(
     h("h1", {}, "Reconfiguration jobs"),
+    panel,
     h("div", { class: "cols" },
       h("div", { class: "panel" }, h("h2", {}, "New reconfiguration"), newJobForm(objects, controllers, objName, (job) => { drawRow(job); follow(job); })),
       h("div", { class: "panel" }, list, jobs.length ? null : h("p", { class: "muted", id: "no-jobs" }, "No jobs yet."))),

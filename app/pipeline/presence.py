@@ -1,0 +1,53 @@
+"""Worker presence: each worker process writes its row every reaper round (workers/tasks.py).
+
+A job that waits in `queued` because no worker is alive looks, from the job alone, like a job that
+waits its turn; `live_workers` tells the two apart for the API and the dashboard.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import socket
+
+from sqlalchemy import delete, select, update
+
+from app.registry.db import Database
+from app.registry.models import WorkerPresence, utcnow
+
+#: Rows of workers gone this long are deleted by the next round of any worker.
+FORGET_AFTER = dt.timedelta(days=1)
+
+
+def beat(db: Database, identity: str, name: str, job_id: int | None) -> None:
+    """Insert or refresh this worker's row; drop rows of workers gone for a day."""
+    now = utcnow()
+    with db.session() as s:
+        updated = s.execute(
+            update(WorkerPresence).where(WorkerPresence.identity == identity).values(name=name, job_id=job_id, last_seen_at=now)
+        ).rowcount
+        if not updated:
+            s.add(WorkerPresence(identity=identity, name=name, hostname=socket.gethostname(), pid=os.getpid(),
+                                 job_id=job_id, started_at=now, last_seen_at=now))
+        s.execute(delete(WorkerPresence).where(WorkerPresence.last_seen_at < now - FORGET_AFTER))
+        s.commit()
+
+
+def forget(db: Database, identity: str) -> None:
+    """A worker that shuts down cleanly removes its row."""
+    with db.session() as s:
+        s.execute(delete(WorkerPresence).where(WorkerPresence.identity == identity))
+        s.commit()
+
+
+def workers(db_session, stale_s: float) -> list[dict]:
+    """Every known worker, newest first, with `alive` (seen within `stale_s`) and `seen_s_ago`."""
+    now = utcnow()
+    rows = db_session.scalars(select(WorkerPresence).order_by(WorkerPresence.last_seen_at.desc())).all()
+    out = []
+    for row in rows:
+        ago = (now - row.last_seen_at).total_seconds()
+        out.append({"identity": row.identity, "name": row.name, "hostname": row.hostname, "pid": row.pid,
+                    "job_id": row.job_id, "started_at": row.started_at, "last_seen_at": row.last_seen_at,
+                    "seen_s_ago": round(max(ago, 0.0), 1), "alive": ago <= stale_s})
+    return out
