@@ -3,9 +3,9 @@
 Written here because kombu's own transport (5.7) has a race that kills workers: its `_put` creates
 the message file under its final name and only then writes the payload, and its `_get` takes any
 file with the queue's name without looking at locks. A consumer that lists the folder between the
-two reads an empty file, and the JSON decode error ends the whole Celery worker process (seen in
-CI: the worker died, its jobs stayed `queued`). Here a message is written under a name the consumer
-skips, flushed and fsynced, then renamed into place (atomic within one folder), and a message that
+two reads an empty file, and the JSON decode error ends the whole Celery worker process (the likely
+cause of a CI run whose only worker died and left its jobs `queued`). Here a message is written whole under a name the
+consumer skips, then renamed into place (atomic within one folder), and a message that
 still cannot be decoded is logged and dropped instead of ending the worker: the reaper re-sends a
 job whose message was lost (`queued_redispatch_s`).
 """
@@ -36,8 +36,8 @@ class Channel(filesystem.Channel):
         try:
             with open(partial, "wb") as f:
                 f.write(str_to_bytes(dumps(payload)))
-                f.flush()
-                os.fsync(f.fileno())
+            # No fsync: the database is the source of truth, and a message lost in a power cut is sent
+            # again by the reaper; an fsync made publishing 9x and consuming 2.7x slower (benchmarks).
             os.replace(partial, final)
         except OSError as exc:
             raise ChannelError(f"Cannot add file {final!r} to directory") from exc

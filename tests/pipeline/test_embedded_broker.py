@@ -31,23 +31,23 @@ def _connection(folder) -> Connection:
 
 
 def test_a_message_is_invisible_until_it_is_whole(tmp_path, monkeypatch):
-    """While the payload is being written (at its fsync) a consumer finds nothing; afterwards, the message."""
+    """Until the written file is renamed into place a consumer finds nothing; afterwards, the message."""
     name = _queue_name()
     with _connection(tmp_path) as producer_conn, _connection(tmp_path) as consumer_conn:
         inbox = consumer_conn.SimpleQueue(name)
         seen_mid_write = []
-        real_fsync = os.fsync
+        real_replace = os.replace
 
-        def fsync_and_look(fd: int) -> None:
-            real_fsync(fd)
+        def look_then_replace(src, dst) -> None:  # the file is written, not yet renamed into place
             try:
                 seen_mid_write.append(inbox.get(block=False).payload)
             except queue.Empty:
                 seen_mid_write.append(None)
+            real_replace(src, dst)
 
-        monkeypatch.setattr(os, "fsync", fsync_and_look)
+        monkeypatch.setattr(os, "replace", look_then_replace)
         producer_conn.SimpleQueue(name).put({"job_id": 7})
-        monkeypatch.setattr(os, "fsync", real_fsync)
+        monkeypatch.setattr(os, "replace", real_replace)
         assert seen_mid_write == [None]
         assert inbox.get(timeout=1).payload == {"job_id": 7}
         assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
