@@ -1,7 +1,7 @@
 """Worker presence: each worker process writes its row every reaper round (workers/tasks.py).
 
 A job that waits in `queued` because no worker is alive looks, from the job alone, like a job that
-waits its turn; `live_workers` tells the two apart for the API and the dashboard.
+waits its turn; `workers` tells the two apart for the API and the dashboard.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import os
 import socket
 
 from sqlalchemy import delete, select, update
+from sqlalchemy.orm import Session
 
 from app.registry.db import Database
 from app.registry.models import WorkerPresence, utcnow
@@ -40,10 +41,10 @@ def forget(db: Database, identity: str) -> None:
         s.commit()
 
 
-def workers(db_session, stale_s: float) -> list[dict]:
+def workers(session: Session, stale_s: float) -> list[dict]:
     """Every known worker, newest first, with `alive` (seen within `stale_s`) and `seen_s_ago`."""
     now = utcnow()
-    rows = db_session.scalars(select(WorkerPresence).order_by(WorkerPresence.last_seen_at.desc())).all()
+    rows = session.scalars(select(WorkerPresence).order_by(WorkerPresence.last_seen_at.desc())).all()
     out = []
     for row in rows:
         ago = (now - row.last_seen_at).total_seconds()
