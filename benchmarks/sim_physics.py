@@ -46,21 +46,30 @@ def _episode(env: PegInHoleEnv) -> tuple[float, int, list]:
     return elapsed, steps, ctrls
 
 
-def _raw(env: PegInHoleEnv, ctrls: list) -> float:
-    """CPU seconds of the bare physics of the same episode: ctrl then mj_step(nstep) per period."""
+def _raw(env: PegInHoleEnv, ctrls: list, sensors: bool = False) -> float:
+    """CPU seconds of the bare physics of the same episode: ctrl then mj_step(nstep) per period.
+
+    `sensors=False` switches the sensor stage off altogether (the strict baseline: physics only);
+    `sensors=True` steps the model as compiled, whose sensor stage runs on every physics step (the
+    plain `mj_step` loop an integrator would write; the env runs it on the last step of a period only).
+    """
     m = env.plant.model
     d = mujoco.MjData(m)
     env.reset(seed=0)
     mujoco.mj_copyData(d, m, env.plant.data)
     n = env.plant.n_substeps
     off = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-    m.opt.disableflags |= off  # the bare physics: no sensor stage at all
+    flags = m.opt.disableflags
+    if sensors:
+        m.opt.disableflags &= ~off
+    else:
+        m.opt.disableflags |= off
     t0 = time.process_time()
     for c in ctrls:
         d.ctrl[:6] = c
         mujoco.mj_step(m, d, nstep=n)
     elapsed = time.process_time() - t0
-    m.opt.disableflags &= ~off
+    m.opt.disableflags = flags
     return elapsed
 
 
@@ -82,11 +91,12 @@ def main() -> None:
         asm = preset(g, l).assembly
         env = PegInHoleEnv(asm)
         n_sub = env.plant.n_substeps
-        env_best, raw_best, steps = float("inf"), float("inf"), 0
+        env_best, raw_best, sensed_best, steps = float("inf"), float("inf"), float("inf"), 0
         for _ in range(REPEATS):
             elapsed, steps, ctrls = _episode(env)
             env_best = min(env_best, elapsed / steps)
             raw_best = min(raw_best, _raw(env, ctrls) / len(ctrls))
+            sensed_best = min(sensed_best, _raw(env, ctrls, sensors=True) / len(ctrls))
         depth, c = asm.depth_m, asm.clearance_m
         rows.append(
             {
@@ -98,19 +108,20 @@ def main() -> None:
                 "env_control_steps_per_s": 1.0 / env_best,
                 "raw_control_steps_per_s": 1.0 / raw_best,
                 "overhead_ratio": env_best / raw_best,
+                "overhead_ratio_vs_compiled": env_best / sensed_best,
                 "physics_free": _fixed(env, [0, 0, 0.002, 0, 0, 0]),
                 "physics_pressed": _fixed(env, [c + 4e-5, 0, -depth, 0, 0, 0]),
             }
         )
         env.close()
     print(f"control period 10 ms = {n_sub} physics steps of {env.scene.config.timestep_s * 1e3:.1f} ms")
-    print("| scene | geoms (elements) | physics steps/s, insertion | free | pressed at l = L | env control steps/s | raw loop control steps/s | env / raw |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| scene | geoms (elements) | physics steps/s, insertion | free | pressed at l = L | env control steps/s | raw loop control steps/s | env / raw | env / raw loop with its sensor stage |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['scene']} | {r['geoms']} ({r['elements']}) | {r['physics_steps_per_s_episode']:,.0f} | {r['physics_free']:,.0f} | "
             f"{r['physics_pressed']:,.0f} | {r['env_control_steps_per_s']:,.0f} | {r['raw_control_steps_per_s']:,.0f} | "
-            f"{r['overhead_ratio']:.2f} |"
+            f"{r['overhead_ratio']:.2f} | {r['overhead_ratio_vs_compiled']:.2f} |"
         )
     t0 = time.process_time()
     res = tune(preset("A", 3).assembly)
