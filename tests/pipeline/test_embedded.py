@@ -51,7 +51,7 @@ def test_embedded_job_with_live_events(embedded):
             for line in resp.iter_lines():
                 if line.startswith("data: "):
                     events.append(json.loads(line[6:]))
-        assert events[-1]["state"] == "succeeded", f"{events[-1]}\n{embedded.diagnostics()}"
+        assert events and events[-1]["state"] == "succeeded", f"{events[-1:]}\n{embedded.diagnostics()}"
         progress = [e["progress"] for e in events]
         assert progress == sorted(progress) and len(events) >= 3
         assert {e["stage"] for e in events} >= {"similarity", "transfer"}
