@@ -122,24 +122,24 @@ class ApiServer:
             self.process.wait()
 
 
+def _state_and_parent(stat: Path) -> tuple[str, int] | None:
+    """(state letter, parent pid) from a /proc/<pid>/stat file; None when the process is gone."""
+    try:
+        state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]  # the name in () may hold spaces
+    except (OSError, IndexError, ValueError):
+        return None
+    return state, int(ppid)
+
+
 def child_pids(pid: int) -> list[int]:
     """The live (not zombie) child processes of `pid`, read from /proc."""
-    children = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            state, ppid = stat.read_text().rsplit(")", 1)[1].split()[:2]
-        except (OSError, IndexError):
-            continue
-        if int(ppid) == pid and state != "Z":
-            children.append(int(stat.parent.name))
-    return children
+    return [int(stat.parent.name) for stat in Path("/proc").glob("[0-9]*/stat")
+            if (info := _state_and_parent(stat)) is not None and info[1] == pid and info[0] != "Z"]
 
 
 def pid_alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
+    info = _state_and_parent(Path(f"/proc/{pid}/stat"))
+    return info is not None and info[0] != "Z"
 
 
 def start_api(database_url: str, workdir: Path, *, worker: bool = False, **env_extra: str) -> ApiServer:
