@@ -70,7 +70,7 @@ class EmbeddedWorker:
     def __init__(self, name: str = "embedded@%h", loglevel: str = "WARNING", max_pause_s: float = 60.0):
         self.argv = [sys.executable, "-m", "app.cli", "worker", "--name", name, "--loglevel", loglevel]
         self.max_pause_s = max_pause_s
-        self.restarts = 0
+        self.restarts = 0  # how many times a worker was started again
         self.process: subprocess.Popen | None = None
         self._stopping = threading.Event()
         self._lock = threading.Lock()
@@ -90,8 +90,8 @@ class EmbeddedWorker:
             status = self.process.wait()
             if self._stopping.is_set():
                 return
-            log.warning("embedded worker (pid %s) exited with status %s; starting another in %.0f s",
-                        self.process.pid, status, pause)
+            log.warning("embedded worker (pid %s) exited with status %s; starting another in %.0f s (restart %d)",
+                        self.process.pid, status, pause, self.restarts + 1)
             if self._stopping.wait(pause):
                 return
             pause = min(2 * pause, self.max_pause_s)
