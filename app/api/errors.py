@@ -111,6 +111,20 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_middleware(UnexpectedErrors)
 
 
+class TrackedSend:
+    """An ASGI `send` that remembers whether the response has started: until then a middleware may
+    still answer with an error of its own, after that only re-raising is left."""
+
+    def __init__(self, send) -> None:  # noqa: ANN001
+        self._send = send
+        self.started = False
+
+    async def __call__(self, message) -> None:  # noqa: ANN001
+        if message["type"] == "http.response.start":
+            self.started = True
+        await self._send(message)
+
+
 class UnexpectedErrors:
     """Answer an unexpected exception with the JSON 500 *inside* the app.
 
@@ -126,18 +140,11 @@ class UnexpectedErrors:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        started = False
-
-        async def tracking_send(message) -> None:  # noqa: ANN001
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
-
+        tracked = TrackedSend(send)
         try:
-            await self.app(scope, receive, tracking_send)
+            await self.app(scope, receive, tracked)
         except Exception as exc:
-            if started:
+            if tracked.started:
                 raise
             log.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
             response = error_response(500, f"internal error ({type(exc).__name__}); the request changed nothing")

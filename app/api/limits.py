@@ -11,7 +11,7 @@ import json
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.errors import BodyTooLarge
+from app.api.errors import BodyTooLarge, TrackedSend
 
 
 class BodySizeLimit:
@@ -38,7 +38,6 @@ class BodySizeLimit:
                 await _reply(send, 413, f"request body of {size} bytes is larger than the limit of {limit} bytes")
                 return
         received = 0
-        started = False
 
         async def counted_receive() -> Message:
             nonlocal received
@@ -49,16 +48,11 @@ class BodySizeLimit:
                     raise BodyTooLarge(limit)
             return message
 
-        async def tracked_send(message: Message) -> None:
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
-
+        tracked = TrackedSend(send)
         try:
-            await self.app(scope, counted_receive, tracked_send)
+            await self.app(scope, counted_receive, tracked)
         except BodyTooLarge as exc:
-            if started:
+            if tracked.started:
                 raise
             await _reply(send, 413, str(exc.detail))
 

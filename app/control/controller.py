@@ -43,6 +43,14 @@ import numpy as np
 DIMENSIONS = ("x", "y", "z", "alpha", "beta", "gamma")
 
 
+def reject_unknown_fields(cls: type, d: dict, what: str) -> None:
+    """Refuse keys of `d` that are not fields of the dataclass `cls`: a config read back from JSON
+    with a misspelt key must fail, not fall back to a default. Shared by every config's `from_dict`."""
+    unknown = sorted(set(d) - {f.name for f in fields(cls)})
+    if unknown:
+        raise ValueError(f"{what}: unknown field {', '.join(unknown)}")
+
+
 @dataclass
 class ControllerConfig:
     """Everything the controller needs besides its gains; travels as JSON (`to_dict`/`from_dict`)."""
@@ -88,10 +96,7 @@ class ControllerConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ControllerConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"controller config: unknown field {', '.join(unknown)}")
+        reject_unknown_fields(cls, d, "controller config")
         return cls(**d)
 
 

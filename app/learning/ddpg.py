@@ -25,6 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from app.control.controller import reject_unknown_fields
 from app.learning import checkpoint as ckpt
 from app.learning.networks import Actor, Critic, NetworkSpec
 from app.learning.replay import ReplayBuffer
@@ -79,10 +80,7 @@ class DDPGConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "DDPGConfig":
-        known = {f for f in cls.__dataclass_fields__}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"settings: unknown field {', '.join(unknown)}")
+        reject_unknown_fields(cls, d, "settings")
         d = dict(d)
         if "hidden" in d:
             d["hidden"] = tuple(d["hidden"])

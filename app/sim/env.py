@@ -27,14 +27,14 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from app.control.controller import ControllerConfig, MHCCController, ObservationScale, decouple, observe
+from app.control.controller import ControllerConfig, MHCCController, ObservationScale, decouple, observe, reject_unknown_fields
 from app.control.etcl import Gains, reconfigure
 from app.control.geometry import Assembly, load_assembly_object
 from app.sim.plant import Plant
@@ -93,10 +93,7 @@ class EnvConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "EnvConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"env config: unknown field {', '.join(unknown)}")
+        reject_unknown_fields(cls, d, "env config")
         d = dict(d)
         if isinstance(d.get("scene"), dict):
             d["scene"] = SceneConfig.from_dict(d["scene"])

@@ -40,7 +40,7 @@ solref so that its force per metre of penetration is exactly k dA.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 
 import mujoco
 import numpy as np
@@ -48,6 +48,7 @@ import shapely
 from shapely.geometry import Polygon
 from shapely.geometry.polygon import orient
 
+from app.control.controller import reject_unknown_fields
 from app.control.geometry import Assembly, ResolvedSection
 
 # collision bits: side elements collide with everything, tip elements with all but the walls
@@ -111,10 +112,7 @@ class SceneConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "SceneConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"scene config: unknown field {', '.join(unknown)}")
+        reject_unknown_fields(cls, d, "scene config")
         return cls(**d)
 
 

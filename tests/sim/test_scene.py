@@ -103,3 +103,19 @@ def test_impossible_chamfer_is_reported():
     obj = {"name": "sliver", "section": {"kind": "polygon", "vertices_mm": [[0, 0], [30, 0], [30, 0.5]]}, "depth_mm": 20}
     with pytest.raises(SceneError):
         build_scene(parse_assembly_object(obj))
+
+
+@pytest.mark.parametrize("config, what", [
+    ("app.control.controller:ControllerConfig", "controller config"),
+    ("app.sim.scene:SceneConfig", "scene config"),
+    ("app.sim.env:EnvConfig", "env config"),
+    ("app.learning.ddpg:DDPGConfig", "settings"),
+], ids=lambda v: v.split(":")[-1] if ":" in v else None)
+def test_a_config_refuses_a_misspelt_field(config, what):
+    import importlib
+
+    module, name = config.split(":")
+    cls = getattr(importlib.import_module(module), name)
+    assert cls.from_dict({}) == cls()
+    with pytest.raises(ValueError, match=f"{what}: unknown field timestpe_s"):
+        cls.from_dict({"timestpe_s": 0.001})
