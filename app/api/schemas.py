@@ -15,6 +15,8 @@ T = TypeVar("T")
 MAX_ID = 2**31 - 1
 DbId = Annotated[int, Field(ge=1, le=MAX_ID)]
 Positive = Field(gt=0, le=1e3, allow_inf_nan=False)
+#: A name or label: no control characters (PostgreSQL text cannot hold NUL; the geometry's `name` has the same rule).
+ShortText = Annotated[str, Field(max_length=200, pattern=r"^[^\x00-\x1f]*$")]
 
 
 class Page(BaseModel, Generic[T]):
@@ -71,7 +73,7 @@ class ControllerCreate(BaseModel):
         },
     )
     object_id: DbId
-    name: str = Field("", max_length=200)
+    name: ShortText = ""
     gains: GainsModel
     metrics: dict[str, Any] = Field(default_factory=dict, description="Free-form evaluation figures.")
 
@@ -176,7 +178,7 @@ class JobOut(BaseModel):
 class KeyCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     scope: Literal["read", "write", "admin"]
-    label: str = Field("", max_length=200)
+    label: ShortText = ""
 
 
 class KeyOut(BaseModel):

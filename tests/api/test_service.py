@@ -41,6 +41,17 @@ def test_workers_need_a_key_and_none_run_beside_a_bare_api(api_server, keys):
     assert listed["alive"] == 0 and listed["stale_after_s"] > 0  # this server was started with --no-worker
 
 
+def test_a_control_character_in_a_label_or_name_is_a_422_not_a_500(api_server):
+    """Found by schemathesis: PostgreSQL text cannot hold NUL, so such a label used to fail in the database."""
+    with api_server.client(api_server.admin_key) as admin:
+        r = admin.post("/api/v1/keys", json={"scope": "read", "label": "a\x00b"})
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == "label", r.text
+        obj = admin.post("/api/v1/objects", json=cuboid()).json()
+        gains = {"x": 1e-5, "y": 1e-5, "z": 1e-7, "alpha": 1e-2, "beta": 1e-2, "gamma": 1e-2}
+        r = admin.post("/api/v1/controllers", json={"object_id": obj["id"], "name": "tab\there", "gains": gains})
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == "name", r.text
+
+
 def test_revoked_key_is_refused(api_server):
     with api_server.client(api_server.admin_key) as admin:
         created = admin.post("/api/v1/keys", json={"scope": "read", "label": "to revoke"}).json()
