@@ -12,6 +12,7 @@ import pytest
 from app.artefact.bundle import build_bundle
 from app.artefact.simulate import run_bundle
 from app.learning.seed_registry import seed_agent_dir
+from policy_reference import FLOAT32_TOLERANCE, policy_in_float64
 
 REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
@@ -57,10 +58,9 @@ def test_cli_build_from_agent_dir(tmp_path):
     assert proc.returncode != 0 and "JOB_OR_DIR" in proc.stderr
 
 
-def test_onnx_matches_torch_for_the_trained_agent(target_bundle):
-    """The shipped A5 policy: ONNX Runtime against the same torch graph on 10,000 observations."""
+def test_onnx_matches_the_float64_graph_for_the_trained_agent(target_bundle):
+    """The shipped A5 policy: ONNX Runtime against the same graph in float64 on 10,000 observations."""
     import numpy as np
-    import torch
 
     from app.artefact.bundle import PolicyGraph, observation_divisors
     from app.artefact.runtime import Controller
@@ -72,7 +72,5 @@ def test_onnx_matches_torch_for_the_trained_agent(target_bundle):
     scale = ObservationScale(**ctrl.manifest["observation_scale"])
     div = observation_divisors(scale, cfg.depth_m)
     raw = (np.random.default_rng(7).normal(size=(10_000, 12)) * div * 4).astype(np.float32)
-    graph = PolicyGraph(load_agent(seed_agent_dir("A", 5)).actor, div, scale.clip).eval()
-    with torch.no_grad():
-        want = graph(torch.as_tensor(raw)).numpy()
-    assert np.abs(ctrl.policy(raw) - want).max() < 1e-5
+    graph = PolicyGraph(load_agent(seed_agent_dir("A", 5)).actor, div, scale.clip)
+    assert np.abs(ctrl.policy(raw) - policy_in_float64(graph, raw)).max() < FLOAT32_TOLERANCE
