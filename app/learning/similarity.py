@@ -190,6 +190,8 @@ def evaluate_similarity(
     abs_phi = np.zeros((n_pol, act_dim, observations[0].shape[0]))
     n_step = np.zeros((n_pol, act_dim))
     total, done_units = cfg.samples * n_pol, 0
+    if on_progress is not None:  # the starts are sampled (whole episodes): a sign of life before the rollouts
+        on_progress(0, total)
     for snap, obs0 in zip(snapshots, observations):
         zero_traj, _, steps = _coalition_rollouts(env, snap, obs0, None, masks[:1], cfg.horizon, False)
         env_steps += steps

@@ -277,12 +277,14 @@ def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
     env_fn = env_factory(obj, gains)
     starts = int(job.params.get("eval_starts", 100))
 
-    def on_start(k: int, n: int) -> None:
+    def on_start(k: int, n: int, of: str = "evaluation") -> None:
         jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="evaluate", progress=progress("evaluate", k / n),
-                       message=f"evaluation start {k}/{n}")
+                       message=f"{of} start {k}/{n}")
 
     evaluation = evaluate_policy(env_fn, agent.act, starts, on_start=on_start)
-    evaluation["constant_gain"] = evaluate_policy(env_fn, None, min(starts, 20))
+    evaluation["constant_gain"] = evaluate_policy(env_fn, None, min(starts, 20),
+                                                  on_start=lambda k, n: on_start(k, n, "constant-gain baseline"))
+    jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message="recording a test episode")
     set_result(ctx, job.id, "evaluation", evaluation)
     set_result(ctx, job.id, "test_episode", _trace(env_fn, agent.act, seed=0))
 
@@ -318,7 +320,10 @@ def run_package(ctx: PipelineContext, job: JobView) -> None:
         "similarity_weights": (job.result.get("similarity") or {}).get("weights"),
         "method": job.params.get("method", "wdpd"),
     }
+    # the bundle's ONNX export takes seconds (a cold torch.export): renew the lease on both sides of it
+    jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message="building the controller bundle")
     build_bundle(agent_dir, bundle_path, lineage=lineage, evaluation=job.result.get("evaluation", {}))
+    jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message="storing the controller bundle")
     with ctx.db.session() as s:
         existing = s.query(Controller).filter_by(parent_job_id=job.id).one_or_none()
         if existing is None:

@@ -3,15 +3,21 @@
 A dedicated server per backend (so that fuzzed writes do not meet the other tests' data), with an
 admin key so that every operation is reachable, with valid and with invalid data. Checks: no 5xx, documented status codes, content
 types and headers, and response bodies that conform to the schema. Revoking keys is left out: the
-fuzzer would revoke its own key and test nothing after that.
+fuzzer would revoke its own key and test nothing after that; so is the job event stream, which on a
+job that no worker runs stays open for as long as the fuzzer's `max_seconds` asks (that is its contract).
+
+The examples are the same on every run (hypothesis' derandomize), so that a CI failure reproduces;
+`REFIT_FUZZ_SEED=<int> make test PYTEST_ARGS="-k schema"` draws other ones.
 """
 
 from __future__ import annotations
 
+import os
+
 import httpx
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, seed, settings
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
 from schemathesis.checks import (
@@ -27,6 +33,8 @@ from servers import BOOTSTRAP_KEY, TEST_LIMITS, database_for, start_api
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 #: Examples per operation, generation mode (valid and invalid data) and backend.
 MAX_EXAMPLES = 12
+#: None: the fixed examples; an integer: hypothesis draws with this seed
+FUZZ_SEED = int(os.environ["REFIT_FUZZ_SEED"]) if os.environ.get("REFIT_FUZZ_SEED") else None
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
@@ -49,6 +57,7 @@ def test_api_conforms_to_its_schema(fuzz_server):
     # operation's hypothesis strategy is driven here; a failure names the operation and the case.
     schema = schemathesis.openapi.from_url(f"{fuzz_server.base_url}/openapi.json")
     schema = schema.exclude(method="DELETE", path="/api/v1/keys/{key_id}")
+    schema = schema.exclude(method="GET", path="/api/v1/reconfigurations/{job_id}/events")
     operations = [result.ok() for result in schema.get_all_operations()]
     assert len(operations) >= 15
     failures = []
@@ -56,9 +65,13 @@ def test_api_conforms_to_its_schema(fuzz_server):
     for op, mode in cases:
 
         @given(case=op.as_strategy(generation_mode=mode))
-        @settings(max_examples=MAX_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+        @settings(max_examples=MAX_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), database=None,
+                  derandomize=FUZZ_SEED is None)
         def run(case):
             case.call_and_validate(base_url=fuzz_server.base_url, headers={"X-API-Key": BOOTSTRAP_KEY}, checks=CHECKS, timeout=30)
+
+        if FUZZ_SEED is not None:
+            run = seed(FUZZ_SEED)(run)
 
         try:
             run()

@@ -6,6 +6,7 @@ import hashlib
 import re
 
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from playwright.sync_api import expect
 
 from browser.harness import open_page, screenshot
@@ -97,14 +98,21 @@ def test_heatmap_has_one_cell_per_source_and_dimension_with_the_stored_values(br
         # Hover on a cell: W, Sim, N and the graph term of that source and dimension.
         i, j = 2, 4
         page.locator("#heatmap").scroll_into_view_if_needed()
-        box = page.evaluate(
-            """([i, j]) => { const gd = document.getElementById('heatmap'); const fl = gd._fullLayout;
-                 const r = gd.getBoundingClientRect();
-                 return [r.left + fl.xaxis._offset + fl.xaxis.l2p(j), r.top + fl.yaxis._offset + fl.yaxis.l2p(i)]; }""",
-            [i, j],
-        )
-        page.mouse.move(box[0], box[1])
         hover = page.locator("#heatmap .hoverlayer .hovertext")
+        for _ in range(5):  # the page may still shift while the other charts draw: aim again at the cell
+            box = page.evaluate(
+                """([i, j]) => { const gd = document.getElementById('heatmap'); const fl = gd._fullLayout;
+                     const r = gd.getBoundingClientRect();
+                     return [r.left + fl.xaxis._offset + fl.xaxis.l2p(j), r.top + fl.yaxis._offset + fl.yaxis.l2p(i)]; }""",
+                [i, j],
+            )
+            page.mouse.move(box[0] + 2, box[1] + 2)
+            page.mouse.move(box[0], box[1])
+            try:
+                hover.wait_for(timeout=3_000)
+                break
+            except PlaywrightTimeout:
+                continue
         hover.wait_for()
         text = hover.evaluate("el => { const l = [...el.querySelectorAll('tspan.line')].map(t => t.textContent); return l.length ? l.join('\\n') : el.textContent; }")
         assert f"source {sim['sources'][i]}" in text and f"dimension {sim['dimensions'][j]}" in text

@@ -6,7 +6,11 @@ from learning.toy_env import ToyCompliance
 
 @pytest.fixture(autouse=True)
 def _one_thread():
+    """Learning tests compare runs step for step: one thread, restored after, so no other test inherits it."""
+    before = torch.get_num_threads()
     torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture

@@ -12,8 +12,11 @@ def const_policy(value):
 
 def test_identical_policy_gives_unit_graph_term_and_dimension_structure(toy_env_fn, tmp_path):
     cfg = SimilarityConfig(samples=3)
+    progress = []
     res = evaluate_similarity(toy_env_fn, [("same", const_policy(0.5)), ("other", const_policy(-0.5))],
-                              const_policy(0.5), cfg)
+                              const_policy(0.5), cfg, on_progress=lambda done, total: progress.append((done, total)))
+    # a first sign of life once the starts are sampled (a worker renews its job's lease on it), then one per unit
+    assert progress == [(k, 9) for k in range(10)]
     assert res.dimensions == ["x", "y", "z", "alpha", "beta", "gamma"]
     g = np.asarray(res.graph_term)
     np.testing.assert_allclose(g[0], 1.0, atol=1e-9)

@@ -49,8 +49,9 @@ def test_distillation_terms_match_eq22_by_hand():
         expect_a = 2.0 * sum(w[i, j] * ((t[i, :, j]) ** 2).mean() for i in range(2) for j in range(6))
         qs = torch.stack([c1(obs, act), c2(obs, act)])
         expect_c = 5.0 * sum(w[i].sum() * (qs[i] ** 2).mean() for i in range(2))
-    assert torch.isclose(d.actor_term(obs, pi), expect_a.float())
-    assert torch.isclose(d.critic_term(obs, act, q), expect_c.float())
+    # float32 sums in another order than the hand-written one: 1e-4, not isclose's 1e-5
+    assert torch.isclose(d.actor_term(obs, pi), expect_a.float(), rtol=1e-4)
+    assert torch.isclose(d.critic_term(obs, act, q), expect_c.float(), rtol=1e-4)
 
 
 def test_distillation_pulls_the_target_towards_the_weighted_source(toy_env_fn):

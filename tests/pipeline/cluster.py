@@ -19,7 +19,7 @@ import pytest
 from servers import BOOTSTRAP_KEY, ApiServer, free_port, start_api
 
 REPO = Path(__file__).resolve().parents[2]
-FAST_LEASES = {"REFIT_JOB_LEASE_S": "6", "REFIT_REAPER_INTERVAL_S": "1", "REFIT_QUEUED_REDISPATCH_S": "20",
+FAST_LEASES = {"REFIT_JOB_LEASE_S": "10", "REFIT_REAPER_INTERVAL_S": "1", "REFIT_QUEUED_REDISPATCH_S": "20",
                "REFIT_WORKER_STALE_S": "5"}
 
 

@@ -4,6 +4,7 @@ all real processes. Submit over HTTP, wait, download the result, and survive the
 from __future__ import annotations
 
 import hashlib
+import re
 import time
 
 import pytest
@@ -79,7 +80,8 @@ def test_similarity_parts_ran_on_both_workers(cluster, group_a):
     with cluster.client() as client:
         job = submit(client, group_a, seed=1)
         assert wait_for(client, job["id"], logs=cluster.logs)["state"] == "succeeded"
-    busy = [w for w in cluster.workers if "refit.similarity_part" in w.log()]
+    # "Task refit.similarity_part[<id>] received", not the banner's task list (which every worker prints)
+    busy = [w for w in cluster.workers if re.search(r"Task refit\.similarity_part\[[0-9a-f-]+\] received", w.log())]
     assert len(busy) == 2, cluster.logs()
 
 

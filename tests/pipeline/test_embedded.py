@@ -83,7 +83,7 @@ def test_train_a_source_controller_as_a_job(embedded):
         assert wrong.status_code == 422 and wrong.json()["errors"][0]["field"] == "episodes"
 
 
-def _wait(condition, timeout: float = 30.0):
+def _wait(condition, timeout: float = 90.0):  # generous: a loaded 2-core box starts Python slowly
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = condition()
@@ -95,7 +95,9 @@ def _wait(condition, timeout: float = 30.0):
 
 def test_a_dead_embedded_worker_is_replaced_and_jobs_go_on(embedded):
     """`refit serve` starts a new worker when its worker dies (here by SIGKILL); the next job runs on it."""
-    (first,) = _wait(lambda: child_pids(embedded.process.pid))
+    pids = _wait(lambda: child_pids(embedded.process.pid))
+    assert len(pids) == 1, (pids, embedded.log()[-3000:])
+    first = pids[0]
     with embedded.client(embedded.admin_key) as client:
         def workers() -> dict[int, bool]:
             return {w["pid"]: w["alive"] for w in client.get("/api/v1/workers").raise_for_status().json()["items"]}

@@ -74,11 +74,12 @@ def test_a_worker_outlives_an_empty_message_file(tmp_path):
         worker = subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--name", "t@%h", "--loglevel", "INFO"],
                                   env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     try:
-        deadline = time.monotonic() + 60
-        while "ready" not in log_path.read_text(errors="replace") and time.monotonic() < deadline:
+        deadline = time.monotonic() + 90
+        while " ready." not in log_path.read_text(errors="replace") and time.monotonic() < deadline:
             time.sleep(0.2)
+        assert " ready." in log_path.read_text(errors="replace"), log_path.read_text(errors="replace")[-3000:]
         (tmp_path / "data" / "broker" / "queue" / "1_empty.refit.msg").write_bytes(b"")
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 60
         while "dropped an unreadable message" not in log_path.read_text(errors="replace") and time.monotonic() < deadline:
             time.sleep(0.2)
         assert "dropped an unreadable message of queue refit" in log_path.read_text(errors="replace")
