@@ -1,5 +1,7 @@
 """Step 6: latency of `Controller.step` (ONNX Runtime policy + the MHCC step) against the same policy
-evaluated with numpy alone (plus the same MHCC step) in the same run. Goal: p99 under 0.5 ms."""
+evaluated with numpy alone (plus the same MHCC step) in the same run. Goal: p99 under 0.5 ms.
+Then the exported policy's accuracy for the shipped A5 agent on 10,000 observations: ONNX Runtime
+against torch (both float32; goal under 1e-5) and each against the same graph in float64."""
 
 from __future__ import annotations
 
@@ -9,12 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from app.artefact.bundle import build_bundle, observation_divisors
+from app.artefact.bundle import PolicyGraph, build_bundle, observation_divisors
 from app.artefact.runtime import Controller
 from app.control.controller import ControllerConfig, MHCCController, ObservationScale, decouple
-from app.learning.agent import save_agent
+from app.learning.agent import load_agent, save_agent
 from app.learning.ddpg import init_networks
 from app.learning.networks import NetworkSpec
+from app.learning.seed_registry import seed_agent_dir
 from app.presets import preset
 
 STEPS = 20_000
@@ -79,6 +82,28 @@ def main() -> None:
     r, n = results["runtime (onnxruntime)"], results["numpy policy"]
     print(f"runtime / numpy: p50 x{r[0] / n[0]:.2f}, p99 x{r[1] / n[1]:.2f}; goal p99 < 0.5 ms; "
           f"largest increment difference {diff:.2e}")
+    accuracy()
+
+
+def accuracy(observations: int = 10_000) -> None:
+    """Largest output difference of the shipped A5 policy: ONNX Runtime, torch float32, float64."""
+    import torch
+
+    with tempfile.TemporaryDirectory() as tmp:
+        bundle = Path(tmp) / "A5.zip"
+        build_bundle(seed_agent_dir("A", 5), bundle, lineage={"method": "ddpg", "sources": []})
+        ctrl = Controller.load(bundle)
+    cfg = ControllerConfig.from_dict(ctrl.manifest["controller"])
+    scale = ObservationScale(**ctrl.manifest["observation_scale"])
+    div = observation_divisors(scale, cfg.depth_m)
+    raw = (np.random.default_rng(7).normal(size=(observations, 12)) * div * 4).astype(np.float32)
+    graph = PolicyGraph(load_agent(seed_agent_dir("A", 5)).actor, div, scale.clip).eval()
+    with torch.no_grad():
+        torch32 = graph(torch.as_tensor(raw)).numpy()
+    onnx, exact = ctrl.policy(raw), graph.in_float64(raw)
+    print(f"A5 policy on {observations} observations, largest |difference|: ONNX vs torch (float32 both) "
+          f"{np.abs(onnx - torch32).max():.1e} (goal < 1e-5); ONNX vs float64 {np.abs(onnx - exact).max():.1e}; "
+          f"torch float32 vs float64 {np.abs(torch32 - exact).max():.1e}")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ Members carry a fixed timestamp and sorted order, so the same agent gives the sa
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import importlib.metadata
 import io
@@ -60,6 +61,21 @@ class PolicyGraph(nn.Module):
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         x = torch.clamp(observation / self.divisors, -self.clip, self.clip)
         return torch.clamp(self.actor(x), -1.0, 1.0)
+
+    def in_float64(self, observations: np.ndarray) -> np.ndarray:
+        """The graph's output for raw observations (N, 12), computed in float64 on a copy.
+
+        The reference that float32 evaluations (ONNX Runtime's, torch's own) approximate: two float32
+        evaluations differ by their kernels' rounding, so neither is the other's yardstick.
+        """
+        reference = copy.deepcopy(self).double().eval()
+        with torch.no_grad():
+            return reference(torch.as_tensor(np.asarray(observations, np.float64))).numpy()
+
+    @classmethod
+    def actor_only(cls, actor: nn.Module) -> "PolicyGraph":
+        """The graph without normalisation, for inputs already normalised (as `observe` does)."""
+        return cls(actor, np.ones(12), clip=np.inf)
 
 
 def export_onnx(graph: PolicyGraph) -> bytes:

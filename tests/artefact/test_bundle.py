@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 import torch
 
-from app.artefact.bundle import build_bundle, observation_divisors
+from app.artefact.bundle import PolicyGraph, build_bundle, observation_divisors
 from app.artefact.runtime import BundleError, Controller, read_verified
 from app.control.controller import ControllerConfig, MHCCController, ObservationScale, observe
 from app.learning.agent import save_agent
 from app.learning.ddpg import init_networks
 from app.learning.networks import NetworkSpec
 from app.presets import preset
-from policy_reference import FLOAT32_TOLERANCE, actor_only, policy_in_float64
+from policy_reference import FLOAT32_TOLERANCE
 
 REPO = Path(__file__).resolve().parents[2]
 GAINS = {"x": 8e-5, "y": 8e-5, "z": 4.8e-7, "alpha": 0.08, "beta": 0.08, "gamma": 0.0555}
@@ -71,7 +71,6 @@ def test_same_agent_same_bytes(agent_dir, bundle, tmp_path):
 
 def test_onnx_matches_the_float64_graph_on_10000_observations(agent_dir, bundle):
     """The exported graph (normalisation, actor, clip; float32) against the same module in float64."""
-    from app.artefact.bundle import PolicyGraph
     from app.learning.agent import load_agent
 
     actor = load_agent(agent_dir).actor
@@ -81,27 +80,27 @@ def test_onnx_matches_the_float64_graph_on_10000_observations(agent_dir, bundle)
     raw = (rng.normal(size=(10_000, 12)) * div * 4).astype(np.float32)  # up to ~4 units, some beyond the clip
     got = ctrl.policy(raw)
     graph = PolicyGraph(actor, div, SCALE.clip)
-    assert np.abs(got - policy_in_float64(graph, raw)).max() < FLOAT32_TOLERANCE
+    assert np.abs(got - graph.in_float64(raw)).max() < FLOAT32_TOLERANCE
     assert np.abs(got).max() > 0.5  # the comparison exercised a non-trivial policy
     # a graph that normalised 1 % differently would be caught: the bound is not too loose to see it
     off = PolicyGraph(actor, div * 1.01, SCALE.clip)
-    assert np.abs(got - policy_in_float64(off, raw)).max() > 100 * FLOAT32_TOLERANCE
+    assert np.abs(got - off.in_float64(raw)).max() > 100 * FLOAT32_TOLERANCE
     # and the graph normalises as the environment does (`observe`, in float64 there)
     normalised = np.stack([observe(r[:6], r[6:], CFG.depth_m, SCALE) for r in raw.astype(np.float64)])
-    assert np.abs(got - policy_in_float64(actor_only(actor), normalised)).max() < FLOAT32_TOLERANCE
+    assert np.abs(got - PolicyGraph.actor_only(actor).in_float64(normalised)).max() < FLOAT32_TOLERANCE
 
 
 def test_runtime_step_is_the_mhcc_step(agent_dir, bundle):
     from app.learning.agent import load_agent
 
-    actor = actor_only(load_agent(agent_dir).actor)
+    actor = PolicyGraph.actor_only(load_agent(agent_dir).actor)
     ctrl = Controller.load(bundle)
     ref = MHCCController(GAINS, CFG)
     rng = np.random.default_rng(1)
     for _ in range(50):
         pose = rng.normal(size=6) * [1e-3, 1e-3, 5e-3, 0.01, 0.01, 0.01]
         wrench = rng.normal(size=6) * [5, 5, 5, 0.2, 0.2, 0.2]
-        action = policy_in_float64(actor, observe(pose, wrench, CFG.depth_m, SCALE)[None])[0]
+        action = actor.in_float64(observe(pose, wrench, CFG.depth_m, SCALE)[None])[0]
         # float32 inside the graph vs float64 normalisation here: agree to 1e-8 m (rad) per period
         np.testing.assert_allclose(ctrl.step(pose, wrench), ref.step(pose, wrench, action), rtol=1e-4, atol=1e-8)
 

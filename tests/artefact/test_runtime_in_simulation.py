@@ -12,7 +12,7 @@ import pytest
 from app.artefact.bundle import build_bundle
 from app.artefact.simulate import run_bundle
 from app.learning.seed_registry import seed_agent_dir
-from policy_reference import FLOAT32_TOLERANCE, policy_in_float64
+from policy_reference import FLOAT32_TOLERANCE
 
 REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
@@ -73,4 +73,4 @@ def test_onnx_matches_the_float64_graph_for_the_trained_agent(target_bundle):
     div = observation_divisors(scale, cfg.depth_m)
     raw = (np.random.default_rng(7).normal(size=(10_000, 12)) * div * 4).astype(np.float32)
     graph = PolicyGraph(load_agent(seed_agent_dir("A", 5)).actor, div, scale.clip)
-    assert np.abs(ctrl.policy(raw) - policy_in_float64(graph, raw)).max() < FLOAT32_TOLERANCE
+    assert np.abs(ctrl.policy(raw) - graph.in_float64(raw)).max() < FLOAT32_TOLERANCE
