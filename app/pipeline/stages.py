@@ -277,13 +277,15 @@ def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
     env_fn = env_factory(obj, gains)
     starts = int(job.params.get("eval_starts", 100))
 
-    def on_start(k: int, n: int, of: str = "evaluation") -> None:
+    def on_start(k: int, n: int) -> None:
         jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="evaluate", progress=progress("evaluate", k / n),
-                       message=f"{of} start {k}/{n}")
+                       message=f"evaluation start {k}/{n}")
+
+    def on_baseline_start(k: int, n: int) -> None:  # renews the lease; the progress stays where it is
+        jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message=f"constant-gain baseline start {k}/{n}")
 
     evaluation = evaluate_policy(env_fn, agent.act, starts, on_start=on_start)
-    evaluation["constant_gain"] = evaluate_policy(env_fn, None, min(starts, 20),
-                                                  on_start=lambda k, n: on_start(k, n, "constant-gain baseline"))
+    evaluation["constant_gain"] = evaluate_policy(env_fn, None, min(starts, 20), on_start=on_baseline_start)
     jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message="recording a test episode")
     set_result(ctx, job.id, "evaluation", evaluation)
     set_result(ctx, job.id, "test_episode", _trace(env_fn, agent.act, seed=0))
