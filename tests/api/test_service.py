@@ -6,7 +6,6 @@ import os
 import socket
 import subprocess
 import sys
-import time
 from urllib.parse import urlparse
 
 import httpx
@@ -63,11 +62,11 @@ def test_revoked_key_is_refused(api_server):
         assert all("key" not in k for k in listed)  # the key itself is never shown again
 
 
-def _raw(api_server, head: str, body: bytes = b"") -> tuple[int, bytes, float]:
-    """Send raw bytes, read the answer; returns status, body and the seconds until the answer."""
+def _raw(api_server, head: str, body: bytes = b"") -> tuple[int, bytes]:
+    """Send raw bytes, read the answer; returns status and body. A server that waited for more bytes than
+    were sent would let the 10 s socket timeout raise instead."""
     u = urlparse(api_server.base_url)
     with socket.create_connection((u.hostname, u.port), timeout=10) as s:
-        t0 = time.perf_counter()
         s.sendall(head.encode() + body)
         data = b""
         while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < int(_header(data, b"content-length") or 0):
@@ -75,9 +74,8 @@ def _raw(api_server, head: str, body: bytes = b"") -> tuple[int, bytes, float]:
             if not chunk:
                 break
             data += chunk
-        elapsed = time.perf_counter() - t0
     status = int(data.split(b" ", 2)[1])
-    return status, data.split(b"\r\n\r\n", 1)[1], elapsed
+    return status, data.split(b"\r\n\r\n", 1)[1]
 
 
 def _header(data: bytes, name: bytes) -> bytes | None:
@@ -96,9 +94,8 @@ def test_413_before_the_body_is_read(api_server, keys):
             f"POST /api/v1/objects HTTP/1.1\r\nHost: {u.netloc}\r\nX-API-Key: {keys['write']}\r\n"
             f"Content-Type: {ctype}\r\nContent-Length: {10**9}\r\n\r\n"
         )
-        status, body, elapsed = _raw(api_server, head)
+        status, body = _raw(api_server, head)  # no byte of the body is ever sent
         assert status == 413 and b"larger than the limit" in body
-        assert elapsed < 5
 
 
 def test_413_for_a_chunked_body_over_the_limit(api_server, keys):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import re
-import time
 
 import pytest
 
@@ -154,9 +153,10 @@ def test_cancel_stops_at_the_next_episode(cluster, group_a):
     with cluster.client() as client:
         job = submit(client, group_a, episodes=200, seed=6, method="direct")
         wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 2, logs=cluster.logs)
+        at_cancel = client.get(f"/api/v1/reconfigurations/{job['id']}").json()["result"]["live"]["episode"]
         assert client.post(f"/api/v1/reconfigurations/{job['id']}/cancel").status_code == 202
-        t0 = time.monotonic()
         done = wait_for(client, job["id"], timeout=120, logs=cluster.logs)
         assert done["state"] == "cancelled"
-        assert time.monotonic() - t0 < 60
-        assert done["result"]["live"]["episode"] < 200
+        # the worker looks at the flag once per episode: it stops at the next one (or the one after, when an
+        # episode ended between our reading and the cancel)
+        assert done["result"]["live"]["episode"] <= at_cancel + 2, (at_cancel, done["result"]["live"])
