@@ -13,7 +13,7 @@ from pathlib import Path
 
 from kombu import Connection
 
-from workers.celery_app import EMBEDDED_TRANSPORT
+from workers.celery_app import EMBEDDED_TRANSPORT, embedded_broker_options
 
 MESSAGES = 500
 PAYLOAD = {"job_id": 12345, "source_id": 6, "pad": "x" * 600}  # about a Celery task message's size
@@ -21,10 +21,7 @@ PAYLOAD = {"job_id": 12345, "source_id": 6, "pad": "x" * 600}  # about a Celery 
 
 def _round_trip(transport: str, folder: Path) -> tuple[float, float]:
     """Seconds per message to publish, then to consume, MESSAGES messages through `transport`."""
-    (folder / "control").mkdir(parents=True)
-    options = {"data_folder_in": str(folder), "data_folder_out": str(folder), "control_folder": str(folder / "control"),
-               "store_processed": False}
-    with Connection("filesystem://", transport=transport, transport_options=options) as conn:
+    with Connection("filesystem://", transport=transport, transport_options=embedded_broker_options(folder)) as conn:
         q = conn.SimpleQueue(f"bench-{folder.name}")
         t0 = time.perf_counter()
         for _ in range(MESSAGES):

@@ -136,6 +136,18 @@ class ApiServer:
             self.process.wait()
 
 
+def wait_until(condition, timeout: float = 90.0, interval: float = 0.2):
+    """Poll `condition()` until it returns something truthy; return its last value (falsy on timeout).
+    The default is generous: a loaded 2-core machine starts a Python process slowly."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(interval)
+    return condition()
+
+
 def _state_and_parent(stat: Path) -> tuple[str, int] | None:
     """(state letter, parent pid) from a /proc/<pid>/stat file; None when the process is gone."""
     try:

@@ -4,10 +4,10 @@ Written here because kombu's own transport (5.7) has a race that kills workers: 
 the message file under its final name and only then writes the payload, and its `_get` takes any
 file with the queue's name without looking at locks. A consumer that lists the folder between the
 two reads an empty file, and the JSON decode error ends the whole Celery worker process (the likely
-cause of a CI run whose only worker died and left its jobs `queued`). Here a message is written whole under a name the
-consumer skips, then renamed into place (atomic within one folder), and a message that
-still cannot be decoded is logged and dropped instead of ending the worker: the reaper re-sends a
-job whose message was lost (`queued_redispatch_s`).
+cause of a CI run whose only worker died and left its jobs `queued`). Here a message is written
+whole under a name the consumer skips, then renamed into place (atomic within one folder), and a
+message that still cannot be decoded is logged and dropped instead of ending the worker: the reaper
+re-sends a job whose message was lost (`queued_redispatch_s`).
 """
 
 from __future__ import annotations

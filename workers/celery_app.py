@@ -31,10 +31,14 @@ def broker_config(settings: Settings) -> tuple[str, dict]:
     """The broker URL and transport options for these settings."""
     if settings.broker_url:
         return settings.broker_url, {"visibility_timeout": VISIBILITY_TIMEOUT_S}
-    folder = Path(settings.data_dir).resolve() / "broker"
+    return "filesystem://", embedded_broker_options(Path(settings.data_dir).resolve() / "broker")
+
+
+def embedded_broker_options(folder: Path) -> dict:
+    """Transport options of the embedded broker under `folder` (created): messages in `queue/`."""
     for sub in ("queue", "processed", "control"):
         (folder / sub).mkdir(parents=True, exist_ok=True)
-    return "filesystem://", {
+    return {
         "data_folder_in": str(folder / "queue"),
         "data_folder_out": str(folder / "queue"),
         "processed_folder": str(folder / "processed"),

@@ -52,7 +52,14 @@ def _fail_unless_transient(job_id: int, exc: Exception) -> None:
 
 
 class JobTask(celery_app.Task):
-    """Fails the job when the transport gives up on a message (retries exhausted)."""
+    """Records the job a task works on (for the presence row); fails the job when the transport gives
+    up on a message (retries exhausted). Every task's first argument is the job id."""
+
+    def before_start(self, task_id, args, kwargs) -> None:  # noqa: ANN001
+        _node["job_id"] = int(args[0]) if args else None
+
+    def after_return(self, status, retval, task_id, args, kwargs, einfo) -> None:  # noqa: ANN001
+        _node["job_id"] = None
 
     def on_failure(self, exc, task_id, args, kwargs, einfo) -> None:  # noqa: ANN001
         if args:
@@ -61,26 +68,20 @@ class JobTask(celery_app.Task):
 
 @celery_app.task(name="refit.advance", bind=True, base=JobTask, **RETRY)
 def advance_task(self, job_id: int) -> str:
-    _node["job_id"] = job_id
     try:
         return runner.advance(context(), job_id)
     except Exception as exc:  # noqa: BLE001 - the job records it
         _fail_unless_transient(job_id, exc)
         return "failed"
-    finally:
-        _node["job_id"] = None
 
 
 @celery_app.task(name="refit.similarity_part", bind=True, base=JobTask, **RETRY)
 def similarity_part_task(self, job_id: int, source_id: int) -> str:
-    _node["job_id"] = job_id
     try:
         return runner.similarity_part(context(), job_id, source_id)
     except Exception as exc:  # noqa: BLE001
         _fail_unless_transient(job_id, exc)
         return "failed"
-    finally:
-        _node["job_id"] = None
 
 
 class CeleryDispatcher:

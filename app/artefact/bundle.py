@@ -36,7 +36,7 @@ from app.artefact.runtime import (
     FORMAT, FORMAT_VERSION, MANIFEST, MANIFEST_DIGEST, ONNX_INPUT, ONNX_OUTPUT, POLICY_ONNX, sha256,
 )
 from app.control.controller import DIMENSIONS, ControllerConfig, ObservationScale
-from app.learning.agent import load_agent
+from app.learning.agent import ACTOR_FILE, load_agent
 
 ONNX_OPSET = 18
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)
@@ -213,7 +213,7 @@ def build_bundle(
     graph = PolicyGraph(agent.actor, divisors, observation_scale.clip)
     files = {
         POLICY_ONNX: export_onnx(graph),
-        "policy.safetensors": (Path(agent_dir) / "actor.safetensors").read_bytes(),
+        "policy.safetensors": (Path(agent_dir) / ACTOR_FILE).read_bytes(),
         "ros2_controllers.yaml": ros2_yaml(gains, controller).encode(),
     }
     manifest = {

@@ -304,9 +304,11 @@ def _put_file(ctx: PipelineContext, session, path: Path, media_type: str) -> str
 
 def _put_agent(ctx: PipelineContext, session, agent_dir: Path) -> tuple[str, str, dict]:
     """Store the saved agent's actor and critic; return their digests and its agent.json record."""
-    actor = _put_file(ctx, session, agent_dir / "actor.safetensors", "application/vnd.safetensors")
-    critic = _put_file(ctx, session, agent_dir / "critic.safetensors", "application/vnd.safetensors")
-    return actor, critic, json.loads((agent_dir / "agent.json").read_text())
+    from app.learning.agent import ACTOR_FILE, CRITIC_FILE, RECORD_FILE
+
+    actor = _put_file(ctx, session, agent_dir / ACTOR_FILE, "application/vnd.safetensors")
+    critic = _put_file(ctx, session, agent_dir / CRITIC_FILE, "application/vnd.safetensors")
+    return actor, critic, json.loads((agent_dir / RECORD_FILE).read_text())
 
 
 def run_package(ctx: PipelineContext, job: JobView) -> None:

@@ -146,7 +146,6 @@ class IdempotencyRecord(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 
-
 class WorkerPresence(Base):
     """A worker process that is, or was lately, alive: it writes this row every reaper round.
 

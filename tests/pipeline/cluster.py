@@ -16,7 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from servers import BOOTSTRAP_KEY, ApiServer, free_port, start_api
+from servers import BOOTSTRAP_KEY, ApiServer, free_port, start_api, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 FAST_LEASES = {"REFIT_JOB_LEASE_S": "10", "REFIT_REAPER_INTERVAL_S": "1", "REFIT_QUEUED_REDISPATCH_S": "20",
@@ -123,6 +123,17 @@ class Cluster:
     def client(self) -> httpx.Client:
         return self.api.client(BOOTSTRAP_KEY)
 
+    def wait_until_alive(self, timeout: float = 90.0) -> None:
+        """Until every running worker is listed alive (its first presence row is written once it is ready)."""
+        with self.client() as c:
+            def all_alive() -> bool:
+                items = c.get("/api/v1/workers").raise_for_status().json()["items"]
+                alive = {w["name"].split("@")[0] for w in items if w["alive"]}
+                return all(w.name in alive for w in self.workers if w.process.poll() is None)
+
+            if not wait_until(all_alive, timeout):
+                raise RuntimeError(f"workers not alive after {timeout:.0f} s:\n{self.logs()}")
+
     def cli(self, *args: str) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "app.cli", *args], env=self.env, cwd=REPO, capture_output=True,
                               text=True, timeout=300)
@@ -152,6 +163,11 @@ def start_cluster(database_url: str, broker_url: str, workdir: Path, workers: in
     cluster = Cluster(env=env, workdir=workdir, api=api)
     for i in range(workers):
         cluster.start_worker(f"w{i}")
+    try:
+        cluster.wait_until_alive()
+    except BaseException:
+        cluster.stop()
+        raise
     return cluster
 
 

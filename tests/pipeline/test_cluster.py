@@ -11,6 +11,7 @@ import pytest
 from app.presets import preset
 from pipeline.cluster import Cluster, RedisServer, start_cluster, wait_for
 from servers import postgres_server  # noqa: F401  (fixture)
+from servers import wait_until
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
@@ -153,6 +154,10 @@ def test_cancel_stops_at_the_next_episode(cluster, group_a):
     with cluster.client() as client:
         job = submit(client, group_a, episodes=200, seed=6, method="direct")
         wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 2, logs=cluster.logs)
+        # the worker that trains it says so in its presence row (written every reaper round, 1 s here)
+        running_on = wait_until(lambda: [w["name"] for w in client.get("/api/v1/workers").json()["items"]
+                                         if w["alive"] and w["job_id"] == job["id"]], timeout=10)
+        assert len(running_on) == 1, client.get("/api/v1/workers").json()
         at_cancel = client.get(f"/api/v1/reconfigurations/{job['id']}").json()["result"]["live"]["episode"]
         assert client.post(f"/api/v1/reconfigurations/{job['id']}/cancel").status_code == 202
         done = wait_for(client, job["id"], timeout=120, logs=cluster.logs)

@@ -8,13 +8,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
 from app.presets import preset
 from pipeline.cluster import FAST_LEASES, REPO, wait_for
-from servers import child_pids, pid_alive, start_api
+from servers import child_pids, pid_alive, start_api, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -83,32 +82,22 @@ def test_train_a_source_controller_as_a_job(embedded):
         assert wrong.status_code == 422 and wrong.json()["errors"][0]["field"] == "episodes"
 
 
-def _wait(condition, timeout: float = 90.0):  # generous: a loaded 2-core box starts Python slowly
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.2)
-    return condition()
-
-
 def test_a_dead_embedded_worker_is_replaced_and_jobs_go_on(embedded):
     """`refit serve` starts a new worker when its worker dies (here by SIGKILL); the next job runs on it."""
-    pids = _wait(lambda: child_pids(embedded.process.pid))
+    pids = wait_until(lambda: child_pids(embedded.process.pid))
     assert len(pids) == 1, (pids, embedded.log()[-3000:])
     first = pids[0]
     with embedded.client(embedded.admin_key) as client:
         def workers() -> dict[int, bool]:
             return {w["pid"]: w["alive"] for w in client.get("/api/v1/workers").raise_for_status().json()["items"]}
 
-        assert _wait(lambda: workers().get(first)), workers()  # the live worker is listed
+        assert wait_until(lambda: workers().get(first)), workers()  # the live worker is listed
         os.kill(first, signal.SIGKILL)
-        replacement = _wait(lambda: [p for p in child_pids(embedded.process.pid) if p != first])
+        replacement = wait_until(lambda: [p for p in child_pids(embedded.process.pid) if p != first])
         assert replacement, embedded.log()[-3000:]
         assert f"embedded worker (pid {first}) exited with status -9" in embedded.log()
         # the new one is listed alive; the killed one, no longer refreshing its row, goes stale (5 s here)
-        assert _wait(lambda: workers().get(replacement[0]) and workers().get(first) is False), workers()
+        assert wait_until(lambda: workers().get(replacement[0]) and workers().get(first) is False), workers()
         src = next(c for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
                    if c["name"].startswith("A1"))
         job = client.post(f"/api/v1/controllers/{src['id']}/train", json={"episodes": 2, "seed": 3, "eval_starts": 1})
@@ -121,9 +110,9 @@ def test_the_embedded_worker_ends_with_serve(tmp_path, how):
     """No orphan: the worker goes when `refit serve` goes, also when serve is killed and cannot clean up."""
     api = start_api(f"sqlite:///{tmp_path / 'refit.sqlite3'}", tmp_path, worker=True, REFIT_BROKER_URL="")
     try:
-        (worker,) = _wait(lambda: child_pids(api.process.pid))
+        (worker,) = wait_until(lambda: child_pids(api.process.pid))
         api.process.send_signal(how)
         assert api.process.wait(30) == (0 if how == signal.SIGTERM else -signal.SIGKILL)
-        assert _wait(lambda: not pid_alive(worker)), f"worker {worker} outlived serve:\n{api.log()[-3000:]}"
+        assert wait_until(lambda: not pid_alive(worker)), f"worker {worker} outlived serve:\n{api.log()[-3000:]}"
     finally:
         api.stop()

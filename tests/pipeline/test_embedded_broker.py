@@ -6,15 +6,14 @@ import os
 import queue
 import subprocess
 import sys
-import time
 import uuid
 
 import pytest
 from kombu import Connection
 
 from pipeline.cluster import REPO
-from servers import pid_alive
-from workers.celery_app import EMBEDDED_TRANSPORT
+from servers import pid_alive, wait_until
+from workers.celery_app import EMBEDDED_TRANSPORT, embedded_broker_options
 
 
 def _queue_name() -> str:
@@ -24,10 +23,7 @@ def _queue_name() -> str:
 
 
 def _connection(folder) -> Connection:
-    (folder / "control").mkdir(parents=True, exist_ok=True)
-    return Connection("filesystem://", transport=EMBEDDED_TRANSPORT, transport_options={
-        "data_folder_in": str(folder), "data_folder_out": str(folder), "control_folder": str(folder / "control"),
-        "store_processed": False})
+    return Connection("filesystem://", transport=EMBEDDED_TRANSPORT, transport_options=embedded_broker_options(folder))
 
 
 def test_a_message_is_invisible_until_it_is_whole(tmp_path, monkeypatch):
@@ -50,17 +46,17 @@ def test_a_message_is_invisible_until_it_is_whole(tmp_path, monkeypatch):
         monkeypatch.setattr(os, "replace", real_replace)
         assert seen_mid_write == [None]
         assert inbox.get(timeout=1).payload == {"job_id": 7}
-        assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+        assert not [p for p in (tmp_path / "queue").iterdir() if p.name.endswith(".partial")]
 
 
 def test_an_unreadable_message_is_dropped_and_the_next_one_delivered(tmp_path):
     name = _queue_name()
     with _connection(tmp_path) as conn:
         inbox = conn.SimpleQueue(name)
-        (tmp_path / f"0_truncated.{name}.msg").write_bytes(b'{"body": "eyJ')  # sorts before any new message
+        (tmp_path / "queue" / f"0_truncated.{name}.msg").write_bytes(b'{"body": "eyJ')  # sorts before any new message
         inbox.put({"job_id": 8})
         assert inbox.get(timeout=1).payload == {"job_id": 8}
-        assert not list(tmp_path.glob(f"*.{name}.msg"))
+        assert not list((tmp_path / "queue").glob(f"*.{name}.msg"))
 
 
 @pytest.mark.slow
@@ -73,17 +69,15 @@ def test_a_worker_outlives_an_empty_message_file(tmp_path):
     with open(log_path, "wb") as log:
         worker = subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--name", "t@%h", "--loglevel", "INFO"],
                                   env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+
+    def log_text() -> str:
+        return log_path.read_text(errors="replace")
+
     try:
-        deadline = time.monotonic() + 90
-        while " ready." not in log_path.read_text(errors="replace") and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert " ready." in log_path.read_text(errors="replace"), log_path.read_text(errors="replace")[-3000:]
+        assert wait_until(lambda: " ready." in log_text()), log_text()[-3000:]
         (tmp_path / "data" / "broker" / "queue" / "1_empty.refit.msg").write_bytes(b"")
-        deadline = time.monotonic() + 60
-        while "dropped an unreadable message" not in log_path.read_text(errors="replace") and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert "dropped an unreadable message of queue refit" in log_path.read_text(errors="replace")
-        assert pid_alive(worker.pid), log_path.read_text(errors="replace")[-3000:]
+        assert wait_until(lambda: "dropped an unreadable message of queue refit" in log_text(), timeout=60), log_text()[-3000:]
+        assert pid_alive(worker.pid), log_text()[-3000:]
     finally:
         worker.terminate()
         worker.wait(30)
