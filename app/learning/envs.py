@@ -47,3 +47,19 @@ def etcl_gains(group: str, label: int) -> Gains:
     if isinstance(gains, dict):
         return Gains.from_dict(gains)
     return reconfigure(assembly, [base_reference(group)]).gains
+
+
+def agent_domain(record: dict, env_maker: Callable[[Any, Any], Callable[[], gym.Env]] | None = None
+                 ) -> Callable[[], gym.Env] | None:
+    """The factory of the domain an agent was trained in (its record's object and gains), for
+    Algorithm 1's source-domain graphs; None when the record does not name an object.
+    `env_maker(assembly, gains)` replaces the MuJoCo env (runs.EnvMaker)."""
+    obj = record.get("object")
+    if not obj:
+        return None
+    gains = Gains.from_dict(record["gains"]) if record.get("gains") else None
+    if env_maker is None:
+        return peg_in_hole(obj, gains)
+    from app.control.geometry import load_assembly_object
+
+    return env_maker(load_assembly_object(obj), gains)

@@ -94,7 +94,7 @@ def _similarity_job(job: dict) -> dict:
     from app.learning.agent import load_agent
     from app.learning.ddpg import init_networks
     from app.learning.agent import Agent
-    from app.learning.envs import peg_in_hole
+    from app.learning.envs import agent_domain, peg_in_hole
     from app.learning.similarity import evaluate_similarity
     from app.presets import preset
 
@@ -106,7 +106,7 @@ def _similarity_job(job: dict) -> dict:
     sources = []
     for d in job["sources"]:
         a = load_agent(d)
-        sources.append((a.record["object"]["name"], a.act))
+        sources.append((a.record["object"]["name"], a.act, agent_domain(a.record)))
     scfg = SimilarityConfig(**{**job["similarity_cfg"], "seed": cfg.seed})
     return evaluate_similarity(env_fn, sources, Agent(actor, critic).act, scfg).as_dict()
 

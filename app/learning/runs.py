@@ -20,6 +20,7 @@ from app.control.etcl import Gains
 from app.control.geometry import Assembly, load_assembly_object
 from app.learning import ddpg
 from app.learning.agent import Agent, load_agent, save_agent
+from app.learning.envs import agent_domain
 from app.learning.evaluation import evaluate_policy
 from app.learning.wdpd import TransferConfig, transfer
 
@@ -133,8 +134,9 @@ def transfer_to(
             sources.append((agent.record.get("object", {}).get("name", Path(d).name), agent))
     env_fn = env_maker(assembly, gains)
     used_gains, obs_space, act_space = _env_gains(env_fn, gains)
+    domains = [agent_domain(a.record, env_maker) for _, a in sources]
     res = transfer(env_fn, sources, cfg, tcfg, similarity=similarity, on_episode=on_episode,
-                   checkpoint_dir=out / "checkpoint")
+                   checkpoint_dir=out / "checkpoint", source_env_fns=domains)
     if res.train.stopped:
         return None
     record = {

@@ -26,6 +26,7 @@ import torch
 
 from app.learning import ddpg
 from app.learning.agent import Agent
+from app.learning.envs import agent_domain
 from app.learning.networks import Actor, Critic
 from app.learning.similarity import SimilarityConfig, SimilarityResult, evaluate_similarity
 
@@ -114,12 +115,14 @@ def transfer(
     similarity: SimilarityResult | None = None,
     on_episode: ddpg.OnEpisode | None = None,
     checkpoint_dir: str | Path | None = None,
+    source_env_fns: Sequence[ddpg.EnvFactory | None] | None = None,
 ) -> TransferResult:
     """Train a target agent by `tcfg.method`, evaluating similarity first where the method needs it.
 
     The similarity is computed with the target's initial actor (the one DDPG starts from, which the
     warm-up does not change), so evaluating it before the warm-up equals evaluating it during it.
-    A similarity saved next to the checkpoint is reused on resume.
+    A similarity saved next to the checkpoint is reused on resume. `source_env_fns` are the source
+    domains (Algorithm 1's graph_domain 'source'); by default each agent's record names its own.
     """
     tcfg.validate()
     t0 = time.perf_counter()
@@ -134,7 +137,9 @@ def transfer(
             target_actor, _ = ddpg.init_networks(spec, cfg.seed)
             target = Agent(actor=target_actor, critic=Critic(spec))
             scfg = SimilarityConfig(**{**asdict(tcfg.similarity), "seed": cfg.seed})
-            similarity = evaluate_similarity(env_fn, [(n, a.act) for n, a in sources], target.act, scfg)
+            domains = source_env_fns if source_env_fns is not None else [agent_domain(a.record) for _, a in sources]
+            listed = [(n, a.act) if d is None else (n, a.act, d) for (n, a), d in zip(sources, domains)]
+            similarity = evaluate_similarity(env_fn, listed, target.act, scfg)
             if sim_path is not None:
                 sim_path.parent.mkdir(parents=True, exist_ok=True)
                 similarity.write(sim_path)

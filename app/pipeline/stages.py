@@ -111,7 +111,7 @@ def target_policy(job: JobView):
 
 
 def run_similarity_part(ctx: PipelineContext, job: JobView, source_id: int) -> dict:
-    """Algorithm 1 for one source in the target domain (N, the source's and the target's graphs)."""
+    """Algorithm 1 for one source (N in the target domain, the graphs in the domains its settings name), with its per-start values."""
     from app.learning.similarity import SimilarityConfig, evaluate_similarity
 
     target = load_object(ctx.db, job.target_object_id)
@@ -123,19 +123,30 @@ def run_similarity_part(ctx: PipelineContext, job: JobView, source_id: int) -> d
     def on_progress(done: int, total: int) -> None:
         jobs.heartbeat(ctx.db, job.id, None, ctx.lease_s)
 
-    res = evaluate_similarity(env_fn, [(src.name, agent.act)], target_policy(job), cfg, on_progress=on_progress)
+    source = (src.name, agent.act, env_factory(src.assembly.to_dict(), src.gains))  # the source's own domain
+    res = evaluate_similarity(env_fn, [source], target_policy(job), cfg, on_progress=on_progress)
     return res.as_dict()
 
 
 def combine_similarity(job: JobView) -> dict:
-    """Stack the per-source parts (same seed, same starts, same target graph) and weight them (eq. 20)."""
-    from app.learning.similarity import similarity_weights
+    """Recompute eq. 17-20 and the intervals over all sources from the parts' per-start values (same
+    seed, same target starts, so the bootstrap resamples the same start indices for every source and
+    upsilon's rule sees all sources). A part from before per-start values were kept is stacked as is."""
+    from app.learning.similarity import result_from_samples, similarity_weights
 
     ids = job.params["source_controller_ids"]
     parts = [job.result["similarity_parts"][str(i)] for i in ids]
     first = parts[0]
+    names = [p["sources"][0] for p in parts]
+    env_steps = int(sum(p.get("env_steps", 0) for p in parts))
+    wall_s = float(sum(p.get("wall_s", 0.0) for p in parts))
+    if all(p.get("per_start") for p in parts):
+        per_start = {k: [p["per_start"][k][0] for p in parts] for k in ("n_step", "phi_graph", "phi_ref")}
+        res = result_from_samples(names, per_start, first.get("settings", {}), env_steps, wall_s).as_dict()
+        del res["per_start"]  # the parts keep them: the served record stays small
+        return {**res, "source_controller_ids": ids}
     combined = {
-        "sources": [p["sources"][0] for p in parts],
+        "sources": names,
         "source_controller_ids": ids,
         "dimensions": first["dimensions"],
         "n_step_reward": [p["n_step_reward"][0] for p in parts],
@@ -143,8 +154,8 @@ def combine_similarity(job: JobView) -> dict:
         "similarity": [p["similarity"][0] for p in parts],
         "graphs": {k: v for p in parts for k, v in p.get("graphs", {}).items()},
         "settings": first.get("settings", {}),
-        "env_steps": int(sum(p.get("env_steps", 0) for p in parts)),
-        "wall_s": float(sum(p.get("wall_s", 0.0) for p in parts)),
+        "env_steps": env_steps,
+        "wall_s": wall_s,
     }
     norm = combined["settings"].get("weight_norm", "per_dimension")
     combined["weights"] = similarity_weights(np.asarray(combined["similarity"]), norm).tolist()
