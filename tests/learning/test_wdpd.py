@@ -79,10 +79,13 @@ def test_wdpd_transfer_evaluates_similarity_and_reuses_it_on_resume(toy_env_fn, 
     cfg = DDPGConfig(seed=0, episodes=4, warmup_episodes=1, batch_size=16, hidden=(16, 16), checkpoint_every=1)
     tcfg = TransferConfig(method="wdpd")
     tcfg.similarity.samples = 2
-    first = transfer(toy_env_fn, srcs, cfg, tcfg, on_episode=lambda ep, *a: ep < 2, checkpoint_dir=tmp_path / "ck")
+    domains = [toy_env_fn] * len(srcs)  # the toy agents' records name no object: their domain is given
+    first = transfer(toy_env_fn, srcs, cfg, tcfg, on_episode=lambda ep, *a: ep < 2, checkpoint_dir=tmp_path / "ck",
+                     source_env_fns=domains)
     assert first.train.stopped and (tmp_path / "ck.similarity.json").is_file()
-    rest = transfer(toy_env_fn, srcs, cfg, tcfg, checkpoint_dir=tmp_path / "ck")
+    rest = transfer(toy_env_fn, srcs, cfg, tcfg, checkpoint_dir=tmp_path / "ck", source_env_fns=domains)
     assert rest.similarity.weights == first.similarity.weights
-    whole = transfer(toy_env_fn, srcs, cfg, tcfg)
+    assert rest.similarity.intervals == first.similarity.intervals
+    whole = transfer(toy_env_fn, srcs, cfg, tcfg, source_env_fns=domains)
     assert rest.train.returns == whole.train.returns
     np.testing.assert_allclose(np.asarray(whole.weights).sum(axis=0), 1.0)
