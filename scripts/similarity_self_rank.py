@@ -67,6 +67,8 @@ def main() -> None:
     out: dict = {"about": __doc__.strip().splitlines()[0] + " python scripts/similarity_self_rank.py "
                  + " ".join(f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in vars(args).items()),
                  "groups": {}}
+    if OUT.is_file():  # a run over some groups keeps the others' figures (each records its own command)
+        out["groups"] = json.loads(OUT.read_text()).get("groups", {})
     for g in args.groups:
         label = target_label(g)
         target = preset(g, label)
@@ -75,7 +77,7 @@ def main() -> None:
         agents = [load_agent(seed_agent_dir(g, lab)) for lab in labels]
         sources = [(f"{g}{lab}", a.act, agent_domain(a.record)) for lab, a in zip(labels, agents)]
         self_index = labels.index(label)
-        group_out: dict = {"target": target.name, "sources": [s[0] for s in sources], "self": sources[self_index][0],
+        group_out: dict = {"command": out["about"].split(" python ", 1)[-1], "target": target.name, "sources": [s[0] for s in sources], "self": sources[self_index][0],
                            "runs": []}
         for seed in args.seeds:
             spec = DDPGConfig(seed=seed).network()
@@ -98,7 +100,7 @@ def main() -> None:
                         print(g, seed, domain, shapley, upsilon, "self rank", row["self_rank_total_sim"],
                               "totals", row["total_sim"], f"{wall:.0f}s", flush=True)
         out["groups"][g] = group_out
-    OUT.write_text(json.dumps(out, indent=1) + "\n")
+        OUT.write_text(json.dumps(out, indent=1) + "\n")  # after each group: a long run keeps what it measured
 
 
 if __name__ == "__main__":
