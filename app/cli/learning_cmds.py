@@ -99,9 +99,13 @@ def transfer_cmd(
     warmup: Optional[int] = typer.Option(None, help="Warm-up episodes."),
     seed: int = typer.Option(0, help="Seed of the run."),
     gains: str = typer.Option("etcl", help="'etcl' (env default), 'tuned' or a gains JSON."),
-    samples: int = typer.Option(6, help="Algorithm 1's sampled start states."),
+    samples: int = typer.Option(16, help="Algorithm 1's sampled start states (states in contact)."),
     weight_norm: str = typer.Option("per_dimension", help="per_dimension or per_source (eq. 20 as printed)."),
     graph_norm: str = typer.Option("row", help="row or column (eq. 19 as printed)."),
+    graph_domain: str = typer.Option("source", help="source (each source's graph in its own domain) or target "
+                                     "(every graph in the target env: Algorithm 1's loop)."),
+    shapley: str = typer.Option("signed", help="signed or abs (Shapley values averaged with or without their sign)."),
+    upsilon: str = typer.Option("auto", help="auto (the paper's magnitude rule), spread, or a number (the paper: 100)."),
     eval_starts: int = typer.Option(100, help="Seeded starts of the final evaluation."),
     device: str = typer.Option("cpu", help="cpu, cuda or auto."),
 ) -> None:
@@ -116,8 +120,13 @@ def transfer_cmd(
         fail(f"--source: method {method} needs at least one source agent directory")
     assembly = _load_object(object_json)
     cfg = _ddpg_config(episodes, warmup, seed, device)
-    tcfg = TransferConfig(method=method, similarity=SimilarityConfig(samples=samples, weight_norm=weight_norm,
-                                                                     graph_norm=graph_norm))
+    try:
+        ups: float | str = float(upsilon)
+    except ValueError:
+        ups = upsilon
+    tcfg = TransferConfig(method=method, similarity=SimilarityConfig(
+        samples=samples, weight_norm=weight_norm, graph_norm=graph_norm, graph_domain=graph_domain, shapley=shapley,
+        upsilon=ups))
     try:
         tcfg.validate()
     except ValueError as exc:

@@ -87,3 +87,9 @@ def test_cli_rejects_bad_arguments(tmp_path):
     assert r.exit_code == 2 and "--source" in r.output
     r = CliRunner().invoke(app, ["seed", "load", "--verify-only", "--root", str(tmp_path)])
     assert r.exit_code == 2 and "manifest.json" in r.output
+    obj = tmp_path / "a5.json"
+    obj.write_text(json.dumps(preset("A", 5).assembly.spec.model_dump(mode="json")))
+    for flag, value in (("--shapley", "squared"), ("--graph-domain", "both"), ("--upsilon", "large")):
+        r = CliRunner().invoke(app, ["transfer", str(obj), "--out", str(tmp_path / "t"), "--source", str(tmp_path), flag, value])
+        assert r.exit_code == 2 and flag[2:].replace("-", "_") in r.output, (flag, r.output)
+    assert not (tmp_path / "t").exists()

@@ -175,3 +175,17 @@ def test_bad_settings_name_the_field(toy_env_fn):
                          ("bootstrap", -1), ("confidence", 1.5), ("contact_threshold_n", -1.0), ("episodes", 0)]:
         with pytest.raises(ValueError, match=field):
             SimilarityConfig(**{field: value}).validate()
+
+
+def test_upsilon_rules_balance_what_they_say():
+    from app.learning.similarity_stats import upsilon_value
+
+    n = np.array([[-10.0, -30.0], [-20.0, -50.0]])  # sources x dimensions
+    term = np.array([[1.0, 0.5], [0.0, -0.5]])
+    assert upsilon_value(100.0, n, term) == 100.0
+    # magnitude rule: mean|N| = 27.5, mean|term| = 0.5
+    assert upsilon_value("auto", n, term) == pytest.approx(55.0)
+    # spread rule: std over sources of N (5, 10) against of the term (0.5, 0.5), averaged over dimensions
+    assert upsilon_value("spread", n, term) == pytest.approx(7.5 / 0.5)
+    # one source has no spread: the magnitude rule
+    assert upsilon_value("spread", n[:1], term[:1]) == pytest.approx(upsilon_value("auto", n[:1], term[:1]))
