@@ -54,7 +54,30 @@ def seed_agents() -> None:
               f"{r['best_constant']:.1f} (x{r['best_scale']:g}) | {r['champion']} |")
 
 
+def fig6() -> None:
+    import numpy as np
+
+    print("\n| group | target gains | trailing mean at episode 10 | final return | evaluation return per seed | mean | success | hold RMS N |")
+    print("|---|---|---|---|---|---|---|---|")
+    for g in ("A", "B"):
+        p = R / f"fig6_{g}.json"
+        if not p.is_file():
+            continue
+        d = json.loads(p.read_text())
+        for k, s in d["summary"].items():
+            runs = sorted((r for r in d["runs"] if r["tag"] == f"fig6_{k}"), key=lambda r: r["seed"])
+            ev = [r["evaluation"] for r in runs]
+            warm = d["curves"][k]["mean"][d["settings"]["ddpg"]["warmup_episodes"] - 1]
+            holds = [e["end_force_rms_n"] for e in ev if e.get("end_force_rms_n") is not None]
+            per_seed = ", ".join(f"{e['mean_return']:.1f}" for e in ev)
+            print(f"| {g} | {k} | {warm:.2f} | {s['final_return_mean']:.2f} +- {s['final_return_std']:.2f} | "
+                  f"{per_seed} | {np.mean([e['mean_return'] for e in ev]):.2f} | "
+                  f"{min(e['success_rate'] for e in ev):.0%}-{max(e['success_rate'] for e in ev):.0%} | "
+                  f"{np.mean(holds) if holds else float('nan'):.3f} |")
+
+
 if __name__ == "__main__":
     schedules()
     fig8()
     seed_agents()
+    fig6()
