@@ -6,6 +6,14 @@ from pathlib import Path
 R = Path("docs/results")
 
 
+def per_group(name: str):
+    """(group, data) for each group whose `name`_<group>.json exists."""
+    for g in ("A", "B"):
+        p = R / f"{name}_{g}.json"
+        if p.is_file():
+            yield g, json.loads(p.read_text())
+
+
 def schedules() -> None:
     for o in json.loads((R / "schedules.json").read_text())["objects"]:
         print(f"\n{o['object']} ({o['episodes']} starts, seeds {o['first_seed']}+):\n")
@@ -17,11 +25,7 @@ def schedules() -> None:
 def fig8() -> None:
     print("\n| group | method | eval return per seed (0-4) | mean | minus best constant (mean) | wins | success |")
     print("|---|---|---|---|---|---|---|")
-    for g in ("A", "B"):
-        p = R / f"fig8_{g}.json"
-        if not p.is_file():
-            continue
-        d = json.loads(p.read_text())
+    for g, d in per_group("fig8"):
         avc = d.get("adaptive_vs_constant")
         if not avc:
             continue
@@ -59,11 +63,7 @@ def fig6() -> None:
 
     print("\n| group | target gains | trailing mean at episode 10 | final return | evaluation return per seed | mean | success | hold RMS N |")
     print("|---|---|---|---|---|---|---|---|")
-    for g in ("A", "B"):
-        p = R / f"fig6_{g}.json"
-        if not p.is_file():
-            continue
-        d = json.loads(p.read_text())
+    for g, d in per_group("fig6"):
         for k, s in d["summary"].items():
             runs = sorted((r for r in d["runs"] if r["tag"] == f"fig6_{k}"), key=lambda r: r["seed"])
             ev = [r["evaluation"] for r in runs]
