@@ -30,7 +30,8 @@ pytestmark = pytest.mark.slow
 
 #: Smaller budgets than the README's, applied to every command.
 BUDGETS = [(r"--episodes \d+", "--episodes 2"), (r"--seeds \d+", "--seeds 1"),
-           (r'"episodes": \d+', '"episodes": 2'), (r'"eval_starts": \d+', '"eval_starts": 2')]
+           (r'"episodes": \d+', '"episodes": 2'), (r'"eval_starts": \d+', '"eval_starts": 2'),
+           (r'"similarity_samples": \d+', '"similarity_samples": 2')]
 #: Options appended to commands that start so: fewer evaluation starts, the experiment's output in the
 #: test's folder (not docs/results/), a warm-up that fits 2 episodes (Fig. 8's runs need more than 10).
 EXTRA = {

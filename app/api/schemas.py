@@ -159,6 +159,9 @@ class ReconfigurationCreate(BaseModel):
     episodes: int = Field(200, ge=1, le=100_000)
     seed: int = Field(0, ge=0, le=2**31 - 1)
     eval_starts: int = Field(100, ge=1, le=1000, description="Seeded starts of the final evaluation in simulation.")
+    similarity_samples: int = Field(
+        16, ge=1, le=256, description="Start states (in contact) of Algorithm 1 per source: its cost grows linearly "
+        "with them, its bootstrap intervals narrow as 1/sqrt of them.")
     with_direct_baseline: bool = Field(
         False, description="Also train directly on the target with the same budget, for the learning-curve comparison."
     )

@@ -118,7 +118,8 @@ def run_similarity_part(ctx: PipelineContext, job: JobView, source_id: int) -> d
     src = load_controller(ctx.db, source_id)
     agent = load_agent_from_store(ctx.store, src)
     env_fn = env_factory(target.to_dict(), job_gains(job))
-    cfg = SimilarityConfig(seed=int(job.params.get("seed", 0)))
+    samples = int(job.params.get("similarity_samples", SimilarityConfig.samples))
+    cfg = SimilarityConfig(seed=int(job.params.get("seed", 0)), samples=samples, episodes=min(SimilarityConfig.episodes, samples))
 
     def on_progress(done: int, total: int) -> None:
         jobs.heartbeat(ctx.db, job.id, None, ctx.lease_s)

@@ -52,6 +52,7 @@ def test_default_sources_are_all_sources(client, setup):
         ({"method": "magic"}, "method"),
         ({"episodes": 0}, "episodes"),
         ({"seed": -1}, "seed"),
+        ({"similarity_samples": 0}, "similarity_samples"),
     ],
 )
 def test_bad_submissions_name_the_field(client, setup, body, field):

@@ -48,7 +48,7 @@ def group_a(cluster: Cluster) -> dict:
 
 def submit(client, group_a, key: str | None = None, **kw) -> dict:
     body = {"target_object_id": group_a["target"], "source_controller_ids": group_a["sources"], "method": "wdpd",
-            "episodes": 6, "seed": 0, "eval_starts": 3, **kw}
+            "episodes": 6, "seed": 0, "eval_starts": 3, "similarity_samples": 2, **kw}
     headers = {"Idempotency-Key": key} if key else {}
     r = client.post("/api/v1/reconfigurations", json=body, headers=headers)
     assert r.status_code == 202, r.text

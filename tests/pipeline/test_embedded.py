@@ -42,7 +42,7 @@ def test_embedded_job_with_live_events(embedded):
         sources = [c["id"] for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
                    if c["name"].startswith("B")]
         job = client.post("/api/v1/reconfigurations", json={
-            "target_object_id": target["id"], "source_controller_ids": sources, "episodes": 4, "eval_starts": 2,
+            "target_object_id": target["id"], "source_controller_ids": sources, "episodes": 4, "eval_starts": 2, "similarity_samples": 2,
             "with_direct_baseline": True,
         }).raise_for_status().json()
         events = []
@@ -60,6 +60,9 @@ def test_embedded_job_with_live_events(embedded):
         assert done["result"]["controller_id"]
         assert len(done["result"]["baseline"]["returns"]) == len(done["result"]["training"]["returns"]) == 4
         assert set(done["result"]["timings"]) >= {"etcl", "similarity", "transfer", "baseline", "evaluate", "package"}
+        sim = done["result"]["similarity"]  # step 9: the job's number of contact starts, intervals for every matrix
+        assert sim["settings"]["samples"] == 2 and len(sim["sources"]) == len(sources)
+        assert set(sim["intervals"]) >= {"similarity", "weights"} and len(sim["intervals"]["weights"]) == len(sources)
         # step 8: the constant controllers on the same starts, and the champion is what ships
         ev = done["result"]["evaluation"]
         assert set(ev["baselines"]) == {"constant_etcl", "best_constant"} and ev["baselines"]["constant_etcl"]["gain_scale"] == 1.0
