@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from scipy.stats import spearmanr
 
+from app.cli.sim_cmds import HEXAGON
 from app.control.fpm import shape_scales
 from app.control.geometry import load_assembly_object
 from app.learning.agent import Agent, load_agent
@@ -46,8 +47,7 @@ RESULTS = Path("docs/results")
 READINGS = {"default": ("source", "signed", "auto"), "literal": ("target", "abs", 100.0)}
 #: shapes outside the presets, one per group (the gain landscape's hexagon; a stadium for the unions of B)
 OUTSIDE = {
-    "A": {"name": "hexagon-outside-presets", "section": {"kind": "regular_polygon", "sides": 6, "circumradius_mm": 8.0},
-          "depth_mm": 25.0, "clearance_mm": 0.1},
+    "A": HEXAGON,
     "B": {"name": "stadium-outside-presets", "section": {"kind": "union", "parts": [
         {"kind": "circle", "radius_mm": 4.0, "offset_mm": [-6.0, 0.0]},
         {"kind": "circle", "radius_mm": 4.0, "offset_mm": [6.0, 0.0]},
