@@ -8,6 +8,10 @@ The rollouts are run once per graph_domain and seed; the shapley and upsilon rea
 recomputed from the same per-start values (result_from_samples), so they differ by reading only.
 
     nice .venv/bin/python scripts/similarity_self_rank.py [--seeds 0 1] [--samples 16] [--groups A B]
+        [--targets 1 2 3 4] [--domains source target]
+
+With --targets, the other presets of each group are the targets ("targets the defaults were not
+chosen on"); their results go under other_targets.
 
 Writes docs/results/similarity_readings.json.
 """
@@ -57,49 +61,64 @@ def reading_row(res, self_index: int) -> dict:
     }
 
 
+def rank_on_target(g: str, label: int, seeds: list[int], samples: int, domains: list[str], command: str) -> dict:
+    """The group's seed agents as sources, preset `label` of group `g` as the target (its agent is the self-source)."""
+    target = preset(g, label)
+    env_fn = peg_in_hole(target.assembly.to_dict(), None)
+    labels = [p.label for p in load_group(g)]
+    agents = [load_agent(seed_agent_dir(g, lab)) for lab in labels]
+    sources = [(f"{g}{lab}", a.act, agent_domain(a.record)) for lab, a in zip(labels, agents)]
+    self_index = labels.index(label)
+    out: dict = {"command": command, "target": target.name, "sources": [s[0] for s in sources],
+                 "self": sources[self_index][0], "runs": []}
+    for seed in seeds:
+        spec = DDPGConfig(seed=seed).network()
+        target_actor = Agent(actor=init_networks(spec, seed)[0], critic=Critic(spec)).act
+        for domain in domains:
+            cfg = SimilarityConfig(samples=samples, graph_domain=domain, seed=seed)
+            t0 = time.perf_counter()
+            base = evaluate_similarity(env_fn, sources, target_actor, cfg)
+            wall = time.perf_counter() - t0
+            for shapley in SHAPLEY_MODES:
+                for upsilon in (*UPSILON_RULES, 100.0):
+                    settings = {**asdict(cfg), "shapley": shapley, "upsilon": upsilon,
+                                "contact_fraction": base.settings["contact_fraction"]}
+                    res = result_from_samples(base.sources, base.per_start, settings)
+                    row = {"seed": seed, "graph_domain": domain, "shapley": shapley, "upsilon": upsilon,
+                           "wall_s": round(wall, 1), "wall_s_per_source": round(wall / len(sources), 1),
+                           "env_steps": base.env_steps, "contact_fraction": base.settings["contact_fraction"],
+                           **reading_row(res, self_index)}
+                    out["runs"].append(row)
+                    print(target.name, seed, domain, shapley, upsilon, "self rank", row["self_rank_total_sim"],
+                          "totals", row["total_sim"], f"{wall:.0f}s", flush=True)
+    return out
+
+
 def main() -> None:
     torch.set_num_threads(1)
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--samples", type=int, default=SimilarityConfig.samples)
     ap.add_argument("--groups", nargs="+", default=["A", "B"])
+    ap.add_argument("--targets", type=int, nargs="+", default=None,
+                    help="preset labels to use as targets instead of the group's target (kept under other_targets)")
+    ap.add_argument("--domains", nargs="+", default=list(GRAPH_DOMAINS), choices=GRAPH_DOMAINS)
     args = ap.parse_args()
-    out: dict = {"about": __doc__.strip().splitlines()[0] + " python scripts/similarity_self_rank.py "
-                 + " ".join(f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in vars(args).items()),
-                 "groups": {}}
-    if OUT.is_file():  # a run over some groups keeps the others' figures (each records its own command)
-        out["groups"] = json.loads(OUT.read_text()).get("groups", {})
+    command = "python scripts/similarity_self_rank.py " + " ".join(
+        f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in vars(args).items() if v is not None)
+    out: dict = {"about": __doc__.strip().splitlines()[0], "groups": {}, "other_targets": {}}
+    if OUT.is_file():  # a run over some targets keeps the others' figures (each records its own command)
+        old = json.loads(OUT.read_text())
+        out["groups"], out["other_targets"] = old.get("groups", {}), old.get("other_targets", {})
     for g in args.groups:
-        label = target_label(g)
-        target = preset(g, label)
-        env_fn = peg_in_hole(target.assembly.to_dict(), None)
-        labels = [p.label for p in load_group(g)]
-        agents = [load_agent(seed_agent_dir(g, lab)) for lab in labels]
-        sources = [(f"{g}{lab}", a.act, agent_domain(a.record)) for lab, a in zip(labels, agents)]
-        self_index = labels.index(label)
-        group_out: dict = {"command": out["about"].split(" python ", 1)[-1], "target": target.name, "sources": [s[0] for s in sources], "self": sources[self_index][0],
-                           "runs": []}
-        for seed in args.seeds:
-            spec = DDPGConfig(seed=seed).network()
-            target_actor = Agent(actor=init_networks(spec, seed)[0], critic=Critic(spec)).act
-            for domain in GRAPH_DOMAINS:
-                cfg = SimilarityConfig(samples=args.samples, graph_domain=domain, seed=seed)
-                t0 = time.perf_counter()
-                base = evaluate_similarity(env_fn, sources, target_actor, cfg)
-                wall = time.perf_counter() - t0
-                for shapley in SHAPLEY_MODES:
-                    for upsilon in (*UPSILON_RULES, 100.0):
-                        settings = {**asdict(cfg), "shapley": shapley, "upsilon": upsilon,
-                                    "contact_fraction": base.settings["contact_fraction"]}
-                        res = result_from_samples(base.sources, base.per_start, settings)
-                        row = {"seed": seed, "graph_domain": domain, "shapley": shapley, "upsilon": upsilon,
-                               "wall_s": round(wall, 1), "wall_s_per_source": round(wall / len(sources), 1),
-                               "env_steps": base.env_steps, "contact_fraction": base.settings["contact_fraction"],
-                               **reading_row(res, self_index)}
-                        group_out["runs"].append(row)
-                        print(g, seed, domain, shapley, upsilon, "self rank", row["self_rank_total_sim"],
-                              "totals", row["total_sim"], f"{wall:.0f}s", flush=True)
-        out["groups"][g] = group_out
+        if args.targets is None:
+            out["groups"][g] = rank_on_target(g, target_label(g), args.seeds, args.samples, args.domains, command)
+        else:
+            for label in args.targets:
+                if label != target_label(g):
+                    out["other_targets"][f"{g}{label}"] = rank_on_target(g, label, args.seeds, args.samples,
+                                                                         args.domains, command)
+                    OUT.write_text(json.dumps(out, indent=1) + "\n")
         OUT.write_text(json.dumps(out, indent=1) + "\n")  # after each group: a long run keeps what it measured
 
 

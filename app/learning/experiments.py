@@ -2,7 +2,9 @@
 
 - fig6: transfer to the group's target from its cuboid only (WDPD with one source), the target's
   gains set by ETCL, x0.5 and x2.
-- fig7: the dimensional similarity weights of the four sources for the target (both normalisations).
+- fig7: the dimensional similarity weights of the four sources for the target (both normalisations),
+  with their intervals and the spread of total Sim between sources against between seeds; fig8
+  writes it too, from the similarity runs it distils with.
 - fig8: the five methods (wdpd, equal, most, least, direct), K seeds each; mean and spread; episodes
   to threshold and the ratio direct / WDPD; final evaluation over 100 seeded starts.
 - fig9: testing: constant small gains (ETCL x0.5), constant large gains (ETCL x2), and the direct,
@@ -219,38 +221,67 @@ def _similarities(cfg: ExperimentConfig, sources: list[str]) -> list[dict]:
     return _pool_map(_similarity_job, jobs, cfg.workers, f"similarity {cfg.group}")
 
 
-def _plot_heatmap(path: Path, sim: SimilarityResult, title: str) -> None:
+def _plot_fig7(path: Path, sims: list[SimilarityResult], title: str) -> None:
+    """Left: seed 0's weights W_i^j with their bootstrap interval; right: total Sim per source, one dot per seed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    w = sim.weight_matrix()
-    fig, ax = plt.subplots(figsize=(6, 0.6 * len(sim.sources) + 1.6))
+    first = sims[0]
+    w = first.weight_matrix()
+    lo_hi = np.asarray(first.intervals.get("weights", []), float)
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 0.6 * len(first.sources) + 2.0),
+                                  gridspec_kw={"width_ratios": [3, 2]})
     im = ax.imshow(w, cmap="viridis", vmin=0, vmax=max(1e-9, w.max()))
-    ax.set_xticks(range(len(sim.dimensions)), sim.dimensions)
-    ax.set_yticks(range(len(sim.sources)), sim.sources)
+    ax.set_xticks(range(len(first.dimensions)), first.dimensions)
+    ax.set_yticks(range(len(first.sources)), first.sources)
     for i in range(w.shape[0]):
         for j in range(w.shape[1]):
-            ax.text(j, i, f"{w[i, j]:.2f}", ha="center", va="center", color="w", fontsize=8)
+            text = f"{w[i, j]:.2f}" + (f"\n[{lo_hi[i, j, 0]:.2f}, {lo_hi[i, j, 1]:.2f}]" if lo_hi.size else "")
+            ax.text(j, i, text, ha="center", va="center", color="w", fontsize=7)
     fig.colorbar(im, ax=ax)
-    ax.set_title(title, fontsize=9)
+    ax.set_title("W_i^j, seed 0 (90 % bootstrap interval)", fontsize=9)
+    totals = np.array([np.asarray(s.similarity).sum(axis=1) for s in sims])  # seeds x sources
+    for k in range(totals.shape[1]):
+        ax2.scatter(np.full(totals.shape[0], k), totals[:, k], s=18, alpha=0.7)
+        ax2.hlines(totals[:, k].mean(), k - 0.3, k + 0.3, color="k")
+    ax2.set_xticks(range(len(first.sources)), first.sources)
+    ax2.set_ylabel("total similarity sum_j Sim_i^j")
+    ax2.set_title(f"total Sim per source, {len(sims)} seeds (line: mean)", fontsize=9)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def fig7(cfg: ExperimentConfig) -> dict:
-    target, _, labels = _labels(cfg.group)
-    sims = _similarities(cfg, _sources(cfg, labels))
+def source_and_seed_spread(sims: list[dict]) -> dict:
+    """Step 9's separation measure: the spread of total Sim between sources (std over sources of the
+    seed-mean) against the spread between seeds (mean over sources of the std over seeds)."""
+    totals = np.array([np.asarray(s["similarity"]).sum(axis=1) for s in sims])  # seeds x sources
+    between_sources = float(totals.mean(axis=0).std())
+    between_seeds = float(totals.std(axis=0).mean()) if len(sims) > 1 else None
+    ranks = np.argsort(np.argsort(-totals, axis=1), axis=1) + 1
+    return {"total_similarity": totals.tolist(), "between_sources_std": between_sources,
+            "between_seeds_std": between_seeds, "ratio": between_sources / between_seeds if between_seeds else None,
+            "rank_per_seed": ranks.tolist()}
+
+
+def _write_fig7(cfg: ExperimentConfig, target: int, labels: list[int], sims: list[dict]) -> dict:
     first = SimilarityResult.from_dict(sims[0])
     data = {"group": cfg.group, "target": target, "sources": labels, "per_seed": sims,
             "mean_weights": np.mean([s["weights"] for s in sims], axis=0).tolist(),
-            "per_source_weights": first.reweighted("per_source").weights}
+            "per_source_weights": first.reweighted("per_source").weights,
+            "spread": source_and_seed_spread(sims)}
     _write(cfg, "fig7", data)
-    _plot_heatmap(Path(cfg.results_dir) / f"fig7_{cfg.group}.png", first,
-                  f"Fig. 7 ({cfg.group}): WDPD weights W_i^j\n(seed 0, per dimension)")
+    _plot_fig7(Path(cfg.results_dir) / f"fig7_{cfg.group}.png", [SimilarityResult.from_dict(s) for s in sims],
+               f"Fig. 7 ({cfg.group}): dimensional similarity of the sources to the target")
     return data
+
+
+def fig7(cfg: ExperimentConfig) -> dict:
+    target, _, labels = _labels(cfg.group)
+    return _write_fig7(cfg, target, labels, _similarities(cfg, _sources(cfg, labels)))
 
 
 def _methods(cfg: ExperimentConfig) -> list[str]:
@@ -262,6 +293,7 @@ def fig8(cfg: ExperimentConfig) -> dict:
     target, _, labels = _labels(cfg.group)
     sources = _sources(cfg, labels)
     sims = _similarities(cfg, sources)
+    _write_fig7(cfg, target, labels, sims)  # the same Algorithm 1 runs as fig7's: written once, not run twice
     methods = _methods(cfg)
     jobs = [_job(cfg, f"fig8_{m}", m, s, sources, similarity=sims[s] if m in ("wdpd", "most", "least") else None)
             for m in methods for s in range(cfg.seeds)]

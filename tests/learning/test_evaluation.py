@@ -1,5 +1,7 @@
 """Episodes to threshold: the issue's reading and the after-warm-up reading of fig8."""
 
+import numpy as np
+
 from app.learning.evaluation import episodes_to_threshold, threshold_of
 
 
@@ -34,3 +36,18 @@ def test_fig8_summary_ratios_from_runs():
     assert headline["ratio_direct_over_wdpd_to_direct_final"] == 2.5
     assert headline["wdpd_final_ge_direct"] and headline["wdpd_success_rate_mean"] == 1.0
     assert len(curves["wdpd"]["mean"]) == 50
+
+
+def test_source_and_seed_spread_separates_sources_from_seeds():
+    from app.learning.experiments import source_and_seed_spread
+
+    # two seeds, three sources: sources differ by 10 in total Sim, seeds by 1
+    sims = [{"similarity": [[5.0, 5.0], [0.0, 0.0], [-5.0, -5.0]]},
+            {"similarity": [[6.0, 5.0], [1.0, 0.0], [-4.0, -5.0]]}]
+    spread = source_and_seed_spread(sims)
+    assert spread["rank_per_seed"] == [[1, 2, 3], [1, 2, 3]]
+    assert spread["between_seeds_std"] == 0.5
+    assert abs(spread["between_sources_std"] - np.std([10.5, 0.5, -9.5])) < 1e-12
+    assert spread["ratio"] > 10
+    # one seed: no seed spread to compare against
+    assert source_and_seed_spread(sims[:1])["ratio"] is None
