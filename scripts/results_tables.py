@@ -1,5 +1,5 @@
-"""Print the Markdown tables of docs/results.md's step 8 section from the committed JSON (run from the
-repository root: python scripts/results_tables.py > /tmp/tables.md)."""
+"""Print the Markdown tables of docs/results.md's step 8 and 9 sections from the committed JSON (run from
+the repository root: python scripts/results_tables.py > /tmp/tables.md)."""
 import json
 from pathlib import Path
 
@@ -76,8 +76,51 @@ def fig6() -> None:
                   f"{np.mean(holds) if holds else float('nan'):.3f} |")
 
 
+def paired() -> None:
+    """Step 9: each method against equal weights (and WDPD against the others), paired by seed."""
+    import numpy as np
+
+    print("\n| group | pair | difference per seed (0-4) | mean | sd | better on |")
+    print("|---|---|---|---|---|---|")
+    for g, d in per_group("fig8"):
+        ev = {m: s["eval_return"] for m, s in d["summary"].items()}
+        for a, b in (("wdpd", "equal"), ("most", "equal"), ("least", "equal"), ("wdpd", "most"), ("most", "least"),
+                     ("equal", "direct")):
+            if a in ev and b in ev:
+                diff = np.subtract(ev[a], ev[b])
+                print(f"| {g} | {a} - {b} | {', '.join(f'{x:+.2f}' for x in diff)} | {diff.mean():+.2f} | "
+                      f"{diff.std(ddof=1):.2f} | {int((diff > 0).sum())}/{len(diff)} |")
+
+
+def fig7() -> None:
+    """Step 9's Fig. 7: total Sim per source and seed, the spread ratio, seed 0's W with intervals."""
+    for g, d in per_group("fig7"):
+        sp = d.get("spread")
+        if not sp:
+            continue
+        names = [f"{g}{lab}" for lab in d["sources"]]
+        print(f"\n| source -> {g}{d['target']} | total Sim per seed (0-{len(sp['total_similarity']) - 1}) | "
+              f"rank per seed | sum of W (mean over seeds) |\n|---|---|---|---|")
+        w = [sum(row) for row in d["mean_weights"]]
+        for k, name in enumerate(names):
+            print(f"| {name} | {', '.join(f'{t[k]:.2f}' for t in sp['total_similarity'])} | "
+                  f"{', '.join(str(r[k]) for r in sp['rank_per_seed'])} | {w[k]:.2f} |")
+        print(f"\nspread of total Sim between sources {sp['between_sources_std']:.2f}, between seeds "
+              f"{sp['between_seeds_std']:.2f} (ratio {sp['ratio']:.2f})")
+        first = d["per_seed"][0]
+        iv = first["intervals"].get("similarity")
+        if iv:
+            print(f"\nSim_i^j, seed 0, with its 90 % bootstrap interval:\n\n| source | "
+                  + " | ".join(first["dimensions"]) + " |\n|---|" + "---|" * len(first["dimensions"]))
+            for k, name in enumerate(names):
+                print(f"| {name} | " + " | ".join(f"{v:.2f} [{lo:.2f}, {hi:.2f}]" for v, (lo, hi)
+                                                 in zip(first["similarity"][k], iv[k])) + " |")
+
+
 if __name__ == "__main__":
     schedules()
     fig8()
     seed_agents()
     fig6()
+    fig7()
+    paired()

@@ -37,7 +37,7 @@ BUDGETS = [(r"--episodes \d+", "--episodes 2"), (r"--seeds \d+", "--seeds 1"),
 EXTRA = {
     "refit train ": " --warmup 1 --eval-starts 2",
     "refit transfer ": " --warmup 1 --eval-starts 2 --samples 2",
-    "refit experiment ": " --episodes 11 --eval-starts 2 --workers 1 --out results --runs exp-runs",
+    "refit experiment ": " --episodes 11 --eval-starts 2 --similarity-samples 2 --workers 1 --out results --runs exp-runs",
 }
 NOT_RUN = {"make test": "the whole test suite: this test is part of it"}
 
@@ -189,6 +189,7 @@ def test_geometry_commands_run_on_the_shipped_examples(blocks, tmp_path: Path):
     assert "<svg" in (tmp_path / "part.svg").read_text()
     assert zipfile.is_zipfile(tmp_path / "runs" / "controller.zip")
     assert any((tmp_path / "results").glob("fig8_A*"))
+    assert (tmp_path / "results" / "fig7_A.png").is_file()  # fig8 draws fig7 from the similarity it distils with
 
 
 def test_cad_commands_on_a_users_files(blocks, tmp_path: Path):

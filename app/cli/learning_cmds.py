@@ -205,12 +205,15 @@ def _experiment(name: str):
         episodes: int = typer.Option(120, help="Episodes per run."),
         eval_starts: int = typer.Option(100, help="Seeded starts of each evaluation."),
         workers: int = typer.Option(2, help="Parallel processes."),
+        similarity_samples: int = typer.Option(16, min=1, max=256, help="fig7/fig8: Algorithm 1's start states in contact."),
+        similarity_episodes: int = typer.Option(4, min=1, help="fig7/fig8: zero-action insertions the starts are spread over."),
         methods: str = typer.Option("wdpd,equal,most,least,direct", help="fig8/fig9: comma-separated methods (direct always runs)."),
         out: Optional[Path] = typer.Option(None, help="Folder for the JSON, PNG and summary (default docs/results)."),
         runs: Optional[Path] = typer.Option(None, help="Folder for the experiment's agents (default data/experiments)."),
     ) -> None:
         from app.learning.ddpg import DDPGConfig
         from app.learning.experiments import EXPERIMENTS, ExperimentConfig
+        from app.learning.similarity import SimilarityConfig
         from app.learning.wdpd import METHODS
 
         if group not in ("A", "B"):
@@ -224,6 +227,7 @@ def _experiment(name: str):
         if unknown:
             fail(f"--methods: unknown {', '.join(unknown)} (choose from {', '.join(METHODS)})")
         cfg = ExperimentConfig(group=group, seeds=seeds, ddpg=DDPGConfig(episodes=episodes),
+                               similarity=SimilarityConfig(samples=similarity_samples, episodes=similarity_episodes),
                                eval_starts=eval_starts, workers=workers, methods=chosen, **where_to)
         try:
             data = EXPERIMENTS[name](cfg)

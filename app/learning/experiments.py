@@ -79,7 +79,8 @@ def _transfer_job(job: dict) -> dict:
     torch.set_num_threads(1)
     p = preset(job["group"], job["label"])
     cfg = DDPGConfig.from_dict(job["ddpg"])
-    tcfg = TransferConfig(method=job["method"], similarity=SimilarityConfig(**job["similarity_cfg"]))
+    tcfg = TransferConfig(method=job["method"], similarity=SimilarityConfig(**job["similarity_cfg"]),
+                          **job.get("transfer", {}))  # e.g. omega_c for the eq. 22 alternatives
     sim = SimilarityResult.from_dict(job["similarity"]) if job.get("similarity") else None
     gains = Gains.from_dict(job["gains"]) if job.get("gains") else None
     t0 = time.perf_counter()
@@ -246,7 +247,7 @@ def _plot_fig7(path: Path, sims: list[SimilarityResult], title: str) -> None:
     for k in range(totals.shape[1]):
         ax2.scatter(np.full(totals.shape[0], k), totals[:, k], s=18, alpha=0.7)
         ax2.hlines(totals[:, k].mean(), k - 0.3, k + 0.3, color="k")
-    ax2.set_xticks(range(len(first.sources)), first.sources)
+    ax2.set_xticks(range(len(first.sources)), first.sources, rotation=20, ha="right")
     ax2.set_ylabel("total similarity sum_j Sim_i^j")
     ax2.set_title(f"total Sim per source, {len(sims)} seeds (line: mean)", fontsize=9)
     fig.suptitle(title, fontsize=10)
@@ -265,6 +266,11 @@ def source_and_seed_spread(sims: list[dict]) -> dict:
     return {"total_similarity": totals.tolist(), "between_sources_std": between_sources,
             "between_seeds_std": between_seeds, "ratio": between_sources / between_seeds if between_seeds else None,
             "rank_per_seed": ranks.tolist()}
+
+
+def without_per_start(sim: dict) -> dict:
+    """A similarity record without its per-start values (fig8 keeps the matrices; fig7's JSON holds the rest)."""
+    return {k: v for k, v in sim.items() if k != "per_start"}
 
 
 def _write_fig7(cfg: ExperimentConfig, target: int, labels: list[int], sims: list[dict]) -> dict:
@@ -302,7 +308,7 @@ def fig8(cfg: ExperimentConfig) -> dict:
     constants = target_constant_baselines(cfg, target)
     data = {"group": cfg.group, "target": target, "sources": labels, "headline": headline, "summary": summary,
             "constant_baselines": constants, "adaptive_vs_constant": adaptive_vs_constant(runs, constants),
-            "curves": curves, "similarity": sims, "runs": runs,
+            "curves": curves, "similarity": [without_per_start(s) for s in sims], "runs": runs,
             "settings": {"ddpg": cfg.ddpg.as_dict(), "similarity": asdict(cfg.similarity), "seeds": cfg.seeds}}
     _write(cfg, "fig8", data)
     _plot_curves(Path(cfg.results_dir) / f"fig8_{cfg.group}.png", curves,

@@ -20,7 +20,7 @@ pytestmark = [
                        reason="needs step 5's pipeline (app/pipeline/runner.py) and the embedded worker of `refit serve`"),
 ]
 #: A job small enough for a 2-core CI machine: two sources, a few episodes, a short evaluation.
-EPISODES, EVAL_STARTS, N_SOURCES = 4, 2, 2
+EPISODES, EVAL_STARTS, N_SOURCES, SIMILARITY_STARTS = 4, 2, 2, 2
 
 
 def _register_sources(server: ApiServer) -> None:
@@ -75,6 +75,7 @@ def test_start_a_small_reconfiguration_and_watch_it_until_done(browser, embedded
             boxes.nth(i).set_checked(i < N_SOURCES)
         page.fill("#job-episodes", str(EPISODES))
         page.fill("#job-eval-starts", str(EVAL_STARTS))
+        page.fill("#job-similarity-samples", str(SIMILARITY_STARTS))
         page.click("#job-submit")
         expect(page.locator("#job-form-result .notice.ok")).to_contain_text("Queued job")
         job_id = int(page.locator("#job-form-result").inner_text().split("#")[1].rstrip("."))
@@ -101,6 +102,7 @@ def test_start_a_small_reconfiguration_and_watch_it_until_done(browser, embedded
         sim = job["result"]["similarity"]
         assert page.evaluate("document.getElementById('heatmap').data[0].z") == sim["weights"]
         assert len(sim["sources"]) == N_SOURCES
+        assert sim["settings"]["samples"] == SIMILARITY_STARTS  # the form's field reached Algorithm 1
         screenshot(page, "reconfiguration-live-job")
         # The events stream of step 5 may not exist yet; its 404 is then the only tolerated error.
         errors = [e for e in log.unexpected_console_errors() if not ("status of 404" in e and e.rstrip().endswith("/events"))]

@@ -118,6 +118,8 @@ function newJobForm(objects, sources, objName, onCreated) {
   const law = h("select", { id: "job-law", name: "law" }, ["theorem", "paper"].map((l) => h("option", { value: l }, l)));
   const method = h("select", { id: "job-method", name: "method" }, Object.entries(METHODS).map(([m, label]) => h("option", { value: m }, label)));
   const evalStarts = h("input", { id: "job-eval-starts", name: "eval_starts", type: "number", value: 100, min: 1, step: 1 });
+  const simStarts = h("input", { id: "job-similarity-samples", name: "similarity_samples", type: "number", value: 16, min: 1, max: 256, step: 1,
+    title: "Algorithm 1's start states in contact (wdpd, most, least); more starts narrow the weights' intervals and cost about 1.7 s each per source" });
   const direct = h("input", { type: "checkbox", id: "job-direct", name: "with_direct_baseline" });
   const out = h("div", { id: "job-form-result" });
   const form = h("form", { class: "job", id: "job-form" },
@@ -129,7 +131,8 @@ function newJobForm(objects, sources, objName, onCreated) {
       h("div", {}, h("label", { for: "job-law" }, "ETCL law"), law)),
     h("div", { class: "row" },
       h("div", {}, h("label", { for: "job-method" }, "Method"), method),
-      h("div", {}, h("label", { for: "job-eval-starts" }, "Evaluation starts"), evalStarts)),
+      h("div", {}, h("label", { for: "job-eval-starts" }, "Evaluation starts"), evalStarts),
+      h("div", {}, h("label", { for: "job-similarity-samples" }, "Similarity starts"), simStarts)),
     h("label", { class: "check" }, direct, " also train directly on the target (the learning curve's baseline; doubles the training time)"),
     out, h("p", {}, h("button", { type: "submit", id: "job-submit" }, "Start")));
   // an error answer is about the values that were sent: it goes once any of them changes
@@ -137,7 +140,7 @@ function newJobForm(objects, sources, objName, onCreated) {
   form.addEventListener("submit", async (ev) => {
     ev.preventDefault();
     const ids = [...form.querySelectorAll("input[name=source]:checked")].map((i) => Number(i.value));
-    const body = { target_object_id: Number(target.value), episodes: Number(episodes.value), seed: Number(seed.value), law: law.value, method: method.value, eval_starts: Number(evalStarts.value) };
+    const body = { target_object_id: Number(target.value), episodes: Number(episodes.value), seed: Number(seed.value), law: law.value, method: method.value, eval_starts: Number(evalStarts.value), similarity_samples: Number(simStarts.value) };
     if (direct.checked) body.with_direct_baseline = true;
     if (ids.length) body.source_controller_ids = ids;
     try {
