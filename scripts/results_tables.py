@@ -106,7 +106,8 @@ def fig7() -> None:
             print(f"| {name} | {', '.join(f'{t[k]:.2f}' for t in sp['total_similarity'])} | "
                   f"{', '.join(str(r[k]) for r in sp['rank_per_seed'])} | {w[k]:.2f} |")
         print(f"\nspread of total Sim between sources {sp['between_sources_std']:.2f}, between seeds "
-              f"{sp['between_seeds_std']:.2f} (ratio {sp['ratio']:.2f})")
+              f"{sp['between_seeds_std']:.2f} (ratio {sp['ratio']:.2f}), between seeds after removing each seed's "
+              f"mean {sp['between_seeds_std_centred']:.2f} (ratio {sp['ratio_centred']:.2f})")
         first = d["per_seed"][0]
         iv = first["intervals"].get("similarity")
         if iv:

@@ -258,13 +258,21 @@ def _plot_fig7(path: Path, sims: list[SimilarityResult], title: str) -> None:
 
 def source_and_seed_spread(sims: list[dict]) -> dict:
     """Step 9's separation measure: the spread of total Sim between sources (std over sources of the
-    seed-mean) against the spread between seeds (mean over sources of the std over seeds)."""
+    seed-mean) against the spread between seeds (mean over sources of the std over seeds).
+
+    `between_seeds_std` is the measure fixed before the first run; `between_seeds_std_centred` first
+    removes each seed's mean over the sources: a seed's starts shift every source's Sim alike (common
+    random numbers), and eq. 20 only sees the differences between sources, so the centred ratio is the
+    one that says whether the weights' order is the sources' or the seed's."""
     totals = np.array([np.asarray(s["similarity"]).sum(axis=1) for s in sims])  # seeds x sources
     between_sources = float(totals.mean(axis=0).std())
-    between_seeds = float(totals.std(axis=0).mean()) if len(sims) > 1 else None
+    several = len(sims) > 1
+    between_seeds = float(totals.std(axis=0).mean()) if several else None
+    centred = float((totals - totals.mean(axis=1, keepdims=True)).std(axis=0).mean()) if several else None
     ranks = np.argsort(np.argsort(-totals, axis=1), axis=1) + 1
     return {"total_similarity": totals.tolist(), "between_sources_std": between_sources,
             "between_seeds_std": between_seeds, "ratio": between_sources / between_seeds if between_seeds else None,
+            "between_seeds_std_centred": centred, "ratio_centred": between_sources / centred if centred else None,
             "rank_per_seed": ranks.tolist()}
 
 

@@ -49,5 +49,10 @@ def test_source_and_seed_spread_separates_sources_from_seeds():
     assert spread["between_seeds_std"] == 0.5
     assert abs(spread["between_sources_std"] - np.std([10.5, 0.5, -9.5])) < 1e-12
     assert spread["ratio"] > 10
+    # a seed that shifts every source alike is not seed noise for eq. 20: the centred spread removes it
+    shifted = [sims[0], {"similarity": [[15.0, 15.0], [10.0, 10.0], [5.0, 5.0]]}]
+    spread = source_and_seed_spread(shifted)
+    assert spread["between_seeds_std"] == 10.0 and spread["between_seeds_std_centred"] == 0.0
+    assert spread["ratio_centred"] is None  # no seed noise left to compare with
     # one seed: no seed spread to compare against
     assert source_and_seed_spread(sims[:1])["ratio"] is None
