@@ -111,15 +111,11 @@ def main() -> None:
         old = json.loads(OUT.read_text())
         out["groups"], out["other_targets"] = old.get("groups", {}), old.get("other_targets", {})
     for g in args.groups:
-        if args.targets is None:
-            out["groups"][g] = rank_on_target(g, target_label(g), args.seeds, args.samples, args.domains, command)
-        else:
-            for label in args.targets:
-                if label != target_label(g):
-                    out["other_targets"][f"{g}{label}"] = rank_on_target(g, label, args.seeds, args.samples,
-                                                                         args.domains, command)
-                    OUT.write_text(json.dumps(out, indent=1) + "\n")
-        OUT.write_text(json.dumps(out, indent=1) + "\n")  # after each group: a long run keeps what it measured
+        targets = [target_label(g)] if args.targets is None else [t for t in args.targets if t != target_label(g)]
+        for label in targets:
+            where, key = (out["groups"], g) if args.targets is None else (out["other_targets"], f"{g}{label}")
+            where[key] = rank_on_target(g, label, args.seeds, args.samples, args.domains, command)
+            OUT.write_text(json.dumps(out, indent=1) + "\n")  # after each target: a long run keeps what it measured
 
 
 if __name__ == "__main__":

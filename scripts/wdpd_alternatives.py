@@ -36,9 +36,9 @@ def best_teacher(group: str, quality: dict) -> int:
     return int(np.argmax([quality[f"{group}{lab}"]["mean_return"] for lab in _labels(group)[2]]))
 
 
-def jobs_for(cfg: ExperimentConfig, fig8: dict, quality: dict) -> list[dict]:
+def jobs_for(cfg: ExperimentConfig, fig8: dict, best: int) -> list[dict]:
+    """The variants' transfers; `best` indexes the best teacher among the group's sources."""
     sources = _sources(cfg, _labels(cfg.group)[2])
-    best = best_teacher(cfg.group, quality)
     out = []
     for s in range(cfg.seeds):
         sim = fig8["similarity"][s]
@@ -65,9 +65,9 @@ def main() -> None:
         settings = fig8["settings"]
         cfg = ExperimentConfig(group=g, seeds=settings["seeds"], ddpg=DDPGConfig.from_dict(settings["ddpg"]),
                                eval_starts=100, workers=args.workers)
-        quality = use[g]["teachers_in_target_domain"]
-        runs = _pool_map(_transfer_job, jobs_for(cfg, fig8, quality), cfg.workers, f"alternatives {g}")
-        equal = {s: r for s, r in enumerate(fig8["summary"]["equal"]["eval_return"])}
+        best = best_teacher(g, use[g]["teachers_in_target_domain"])
+        runs = _pool_map(_transfer_job, jobs_for(cfg, fig8, best), cfg.workers, f"alternatives {g}")
+        equal = fig8["summary"]["equal"]["eval_return"]  # by seed
         rows = {}
         for v in VARIANTS:
             rs = sorted((r for r in runs if r["tag"] == f"alt_{v}"), key=lambda r: r["seed"])
@@ -79,7 +79,7 @@ def main() -> None:
                        "wins_over_equal": int((diff > 0).sum()), "of": len(diff),
                        "wall_s": [round(r["wall_s"], 1) for r in rs]}
             print(g, v, [round(x, 2) for x in ev], f"minus equal {diff.mean():+.2f}", flush=True)
-        out["groups"][g] = {"variants": rows, "best_teacher": f"{g}{_labels(g)[2][best_teacher(g, quality)]}",
+        out["groups"][g] = {"variants": rows, "best_teacher": f"{g}{_labels(g)[2][best]}",
             "equal_eval_return": fig8["summary"]["equal"]["eval_return"], "wall_s": round(time.perf_counter() - t0, 1)}
         OUT.write_text(json.dumps(out, indent=1) + "\n")
 

@@ -129,11 +129,10 @@ def main() -> None:
         rows = [seed_row(g, s, fig8, teachers, env_fn, args.starts) for s in range(fig8["settings"]["seeds"])]
         best = fig8["constant_baselines"]["best_constant"]["mean_return"]
         policies = {f"{g}{lab}": t.act for lab, t in zip(labels, teachers)}
-        n = len(teachers)
-        policies["mixture_equal"] = mixture_policy(teachers, np.full((n, 6), 1.0 / n))
+        policies["mixture_equal"] = mixture_policy(teachers, method_weights("equal", len(teachers), None))
         for r in rows:
-            w = SimilarityResult.from_dict(fig8["similarity"][r["seed"]]).weight_matrix()
-            policies[f"mixture_wdpd_seed{r['seed']}"] = mixture_policy(teachers, w)
+            sim = SimilarityResult.from_dict(fig8["similarity"][r["seed"]])
+            policies[f"mixture_wdpd_seed{r['seed']}"] = mixture_policy(teachers, method_weights("wdpd", len(teachers), sim))
         quality = {}
         for name, policy in policies.items():
             ev = evaluate_policy(env_fn, policy, args.teacher_starts)
