@@ -13,6 +13,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.dispatch import JobDispatcher, NoopDispatcher
 from app.api.errors import PROBLEM_JSON, install_error_handlers
+from app.api.headers import SecurityHeaders
 from app.api.deps import authenticate
 from app.api.limits import RequestGate, flat_routes
 from app.api.metrics import Metrics, MetricsMiddleware
@@ -48,7 +49,9 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
         yield
         db.dispose()
 
-    app = FastAPI(title="Refit registry", version="1", description=DESCRIPTION, lifespan=lifespan)
+    # /docs is the dashboard's own page (app/web: Swagger UI served locally, no CDN); no ReDoc (it loads from a CDN)
+    app = FastAPI(title="Refit registry", version="1", description=DESCRIPTION, lifespan=lifespan, docs_url=None,
+                  redoc_url=None)
     app.state.settings = settings
     app.state.db = db
     app.state.store = LocalArtefactStore(settings.store_dir)
@@ -72,6 +75,7 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"], allow_headers=["*"])
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    app.add_middleware(SecurityHeaders)  # added last, so outermost: on every answer, the gate's included
 
     def openapi() -> dict:
         # The controller route parses its body by hand (JSON or multipart); add its JSON schema here.

@@ -15,7 +15,7 @@ from app.api.dispatch import JobDispatcher
 from app.api.errors import ApiError
 from app.api.idempotency import Idempotency
 from app.api.limits import STATE_KEY
-from app.api.pagination import DEFAULT_LIMIT, MAX_LIMIT
+from app.api.pagination import CURSOR_PATTERN, DEFAULT_LIMIT, MAX_LIMIT
 from app.api.schemas import MAX_ID
 from app.registry.keys import find_key, scope_allows
 from app.registry.store import ArtefactStore
@@ -117,7 +117,8 @@ class PageParams:
 
 def page_params(
     limit: Annotated[int, Query(ge=1, le=MAX_LIMIT, description=f"Items per page (1-{MAX_LIMIT}).")] = DEFAULT_LIMIT,
-    cursor: Annotated[str | None, Query(max_length=200, description="`next_cursor` of the previous page.")] = None,
+    cursor: Annotated[str | None, Query(pattern=CURSOR_PATTERN, max_length=10,
+                                        description="`next_cursor` of the previous page.")] = None,
 ) -> PageParams:
     return PageParams(limit=limit, cursor=cursor)
 

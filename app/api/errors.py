@@ -84,15 +84,16 @@ def error_response(status: int, detail: str, errors: list[FieldError] | None = N
 
 
 async def send_error(send, status: int, detail: str, errors: list[FieldError] | None = None,  # noqa: ANN001
-                     close: bool = False) -> None:
-    """The same answer from pure ASGI middleware (before the app, or instead of it)."""
+                     close: bool = False, headers: dict[str, str] | None = None) -> None:
+    """The same answer from pure ASGI middleware (before the app, or instead of it); `headers` are
+    added (a 405's Allow)."""
     body = json.dumps(problem(status, detail, errors)).encode()
-    headers = [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(body)).encode())]
-    if status == 401:
-        headers += [(k.lower().encode(), v.encode()) for k, v in WWW_AUTHENTICATE.items()]
+    extra = {**(WWW_AUTHENTICATE if status == 401 else {}), **(headers or {})}
+    headers_out = [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(body)).encode())]
+    headers_out += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in extra.items()]
     if close:
-        headers.append((b"connection", b"close"))
-    await send({"type": "http.response.start", "status": status, "headers": headers})
+        headers_out.append((b"connection", b"close"))
+    await send({"type": "http.response.start", "status": status, "headers": headers_out})
     await send({"type": "http.response.body", "body": body})
 
 

@@ -1,6 +1,9 @@
-"""What is checked before a request body is read (pure ASGI middleware): the API key, the size, the depth.
+"""What is checked before a request body is read (pure ASGI middleware): route, API key, size, depth.
 
-1. Authentication first: a route that needs a key (everything under /api/v1 and /ui except the
+0. Routing first: a path no route matches is left to the app's 404 and a method the path does not
+   support is answered 405 with `Allow` (every method of every route on that path), in both cases
+   without reading the body.
+1. Authentication: a route that needs a key (everything under /api/v1 and /ui except the
    public paths) answers 401 before a byte of the body is read, so an anonymous client cannot make
    the server buffer anything. The key found is left in the request's state; `deps.require` checks
    its scope (403) without a second lookup.
@@ -8,8 +11,11 @@
    it streams and refused as soon as it passes the limit. The larger upload limit applies only to
    multipart bodies on the upload routes (`UPLOAD_ROUTES`); every other body has the JSON limit.
    A query parameter the operation does not declare is a 422 too (it would otherwise be ignored).
-3. JSON depth: a JSON body nested deeper than `MAX_JSON_DEPTH` is a 422 on every route (deep nesting
-   breaks recursive code far from the parser: validators, serialisers, the database's JSON).
+3. JSON depth: every body that is not multipart/form-data (JSON with any Content-Type or none, as
+   the routes that parse by hand accept it) nested deeper than `MAX_JSON_DEPTH` is a 422 on every
+   route (deep nesting breaks recursive code far from the parser: validators, serialisers, the
+   database's JSON, and Python's json module itself at about 1,000 levels). The check is linear in
+   the body's size (`json_depth`); a large body is checked in the thread pool.
 """
 
 from __future__ import annotations
@@ -20,12 +26,15 @@ from urllib.parse import parse_qsl
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from starlette.concurrency import run_in_threadpool
-from starlette.routing import Match
+from starlette.routing import Match, Mount
+from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.api.errors import BodyTooLarge, TrackedSend, send_error
 from app.control.geometry import FieldError
+from app.registry.keys import MISSING_KEY, KeyRefused
 
 #: (method, path pattern) of the routes whose multipart bodies may use the upload limit.
 UPLOAD_ROUTES: list[tuple[str, re.Pattern[str]]] = [("POST", re.compile(r"^/api/v1/controllers/?$"))]
@@ -34,21 +43,54 @@ AUTH_PREFIXES = ("/api/v1/", "/ui/")
 PUBLIC_PATHS = {"/api/v1/health", "/api/v1/metrics"}
 #: Deeper JSON than this is refused (the deepest legitimate body, a union of polygons, is about 7).
 MAX_JSON_DEPTH = 64
+#: Bodies up to this size are checked on the event loop (a few milliseconds at most); larger ones in
+#: the thread pool (10-100 ms per MiB), so that a large body does not hold up other requests.
+INLINE_CHECK_BYTES = 64 * 1024
+#: What a mounted static folder answers besides 405.
+STATIC_METHODS = frozenset({"GET", "HEAD"})
 STATE_KEY = "refit_principal"
 
-_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
-_NOT_BRACKETS = bytes(c for c in range(256) if c not in b"[]{}")
+_BACKSLASH, _QUOTE = 0x5C, 0x22
+#: +1 for an opening bracket, -1 for a closing one, 0 for any other byte.
+_STEP = np.zeros(256, np.int8)
+_STEP[[0x5B, 0x7B]] = 1
+_STEP[[0x5D, 0x7D]] = -1
+
+
+def json_depth(raw: bytes) -> int:
+    """How deep a JSON parser reading `raw` left to right would nest arrays and objects, in O(n).
+
+    Exact for valid JSON. For any other text it is the depth reached before the first closing
+    bracket without an opening one (where every parser stops): brackets inside strings do not
+    count, a backslash escapes the next byte (inside strings that is JSON's rule; outside them the
+    parser stops at the backslash, so what follows it cannot matter), and brackets after an
+    unterminated opening quote do not count either (the parser stops in that string). Vectorised
+    with numpy instead of a byte loop or a regular expression: a few numpy passes, 10-100 ms per MiB
+    whatever the content (the regex-based check it replaces was quadratic on unterminated escaped
+    strings: 40 kB took 10 s).
+    """
+    data = np.frombuffer(raw, np.uint8)
+    if not data.size:
+        return 0
+    index = np.arange(data.size, dtype=np.int32)
+    # A byte is escaped when the run of backslashes just before it has odd length.
+    last_other = np.maximum.accumulate(np.where(data != _BACKSLASH, index, -1))
+    run_before = np.empty_like(index)
+    run_before[0] = 0
+    run_before[1:] = index[:-1] - last_other[:-1]
+    quotes = (data == _QUOTE) & (run_before % 2 == 0)
+    in_string = np.cumsum(quotes, dtype=np.int32) % 2 == 1  # a quote itself counts as inside
+    steps = np.where(in_string | (run_before % 2 == 1), 0, _STEP[data])
+    depth = np.cumsum(steps, dtype=np.int32)
+    stray = np.flatnonzero(depth < 0)
+    if stray.size:
+        depth = depth[: stray[0]]
+    return int(depth.max(initial=0))
 
 
 def json_depth_exceeds(raw: bytes, limit: int = MAX_JSON_DEPTH) -> bool:
-    """Whether the JSON text nests arrays/objects deeper than `limit` (strings skipped; no parse)."""
-    brackets = _STRING.sub(b"", raw).translate(None, _NOT_BRACKETS)
-    depth = 0
-    for c in brackets:
-        depth += 1 if c in (0x5B, 0x7B) else -1
-        if depth > limit:
-            return True
-    return False
+    """Whether the JSON text nests arrays/objects deeper than `limit` (see `json_depth`)."""
+    return json_depth(raw) > limit
 
 
 def loads_bounded(text: str | bytes, limit: int = MAX_JSON_DEPTH) -> Any:
@@ -59,11 +101,19 @@ def loads_bounded(text: str | bytes, limit: int = MAX_JSON_DEPTH) -> Any:
     return json.loads(raw)
 
 
-class RequestGate:
-    """Auth, then size limit, then JSON depth, before the app reads the body.
+def _methods(route: Any) -> frozenset[str] | None:
+    """The methods a route answers (None: any), as its 405 would say."""
+    if isinstance(route, Mount) and isinstance(route.app, StaticFiles):
+        return STATIC_METHODS
+    methods = getattr(route, "methods", None)
+    return frozenset(methods) if methods else None
 
-    `authenticate(key)` returns what `deps.require` needs (the key's id and scope) or None; it runs
-    in the thread pool because it queries the database.
+
+class RequestGate:
+    """Route, then auth, then size limit, then JSON depth, before the app reads the body.
+
+    `authenticate(key)` returns what `deps.require` needs (the key's id and scope) or raises
+    `KeyRefused`; it runs in the thread pool because it queries the database.
     """
 
     def __init__(self, app: ASGIApp, authenticate: Callable[[str], Any], json_limit: int, upload_limit: int,
@@ -75,14 +125,24 @@ class RequestGate:
         self.routes: list[Any] = routes if routes is not None else []
         self._declared: dict[tuple[str, str], set[str]] | None = None
 
-    def _name_route(self, scope: Scope) -> bool:
-        """Whether a route matches the path (an unknown path is left to the app's 404). The route is set
-        in the scope, so that the metrics count the gate's answers under its template like any other."""
+    def _route(self, scope: Scope) -> tuple[Any, frozenset[str]]:
+        """(the route that will answer, or None; the methods of every route on the path).
+
+        The route is set in the scope, so that the metrics count the gate's answers under its
+        template like any other (a 405 under the first route on the path)."""
+        found, allowed = None, frozenset[str]()
         for route in self.routes:
-            if route.matches(scope)[0] is not Match.NONE:
-                scope["route"] = route
-                return True
-        return False
+            match = route.matches(scope)[0]
+            if match is Match.NONE:
+                continue
+            methods = _methods(route)
+            allowed |= methods or frozenset()
+            if found is None and (methods is None or scope["method"] in methods):
+                found = route
+            scope.setdefault("route", route)
+        if found is not None:
+            scope["route"] = found
+        return found, allowed
 
     def _unknown_query(self, scope: Scope) -> str | None:
         """The first query parameter the matched operation does not declare (in the OpenAPI document),
@@ -96,7 +156,7 @@ class RequestGate:
                     self._declared[(method.upper(), path)] = {
                         p["name"] for p in op.get("parameters", []) if p.get("in") == "query"}
         route = scope.get("route")
-        allowed = self._declared.get((scope["method"], getattr(route, "path", None)))
+        allowed = self._declared.get((scope["method"], getattr(route, "path_format", None)))
         if allowed is None:
             return None
         names = {k for k, _ in parse_qsl(scope["query_string"].decode("latin-1"), keep_blank_values=True)}
@@ -114,14 +174,25 @@ class RequestGate:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        headers = dict(scope["headers"])
         path, method = scope["path"], scope["method"]
-        if self._needs_key(path) and method != "OPTIONS" and self._name_route(scope):
+        route, allowed = self._route(scope)
+        if route is None:
+            if allowed:
+                await send_error(send, 405, f"{method} is not allowed on {path}",
+                                 headers={"Allow": ", ".join(sorted(allowed))})
+            else:  # the app's 404 (or its redirect to the path with/without a slash): no body read
+                await self.app(scope, receive, send)
+            return
+        headers = dict(scope["headers"])
+        if self._needs_key(path) and method != "OPTIONS":
             key = headers.get(b"x-api-key", b"").decode("latin-1")
-            principal = await run_in_threadpool(self.authenticate, key) if key else None
-            if principal is None:
-                await send_error(send, 401, "unknown or revoked API key" if key else
-                                 "missing API key: send it in the X-API-Key header")
+            if not key:
+                await send_error(send, 401, MISSING_KEY)
+                return
+            try:
+                principal = await run_in_threadpool(self.authenticate, key)
+            except KeyRefused as exc:
+                await send_error(send, 401, str(exc))
                 return
             scope.setdefault("state", {})[STATE_KEY] = principal
             if (unknown := self._unknown_query(scope)) is not None:
@@ -129,6 +200,10 @@ class RequestGate:
                 await send_error(send, 422, f"{field}: unknown query parameter",
                                  [FieldError(field, "unknown query parameter")])
                 return
+        if sum(name == b"content-type" for name, _ in scope["headers"]) > 1:
+            # The gate and the app must read the same type: two would let one see multipart, the other JSON.
+            await send_error(send, 400, "more than one Content-Type header", close=True)
+            return
         ctype = headers.get(b"content-type", b"").decode("latin-1").lower()
         limit = self._limit(method, path, ctype)
         declared = headers.get(b"content-length")
@@ -144,9 +219,11 @@ class RequestGate:
                 return
         tracked = TrackedSend(send)
         try:
-            if _is_json(ctype):
+            if _may_be_json(ctype):
                 body = await _read_all(receive, limit)
-                if json_depth_exceeds(body):
+                too_deep = (await run_in_threadpool(json_depth_exceeds, body) if len(body) > INLINE_CHECK_BYTES
+                            else json_depth_exceeds(body))
+                if too_deep:
                     reason = f"nested deeper than {MAX_JSON_DEPTH} levels"
                     await send_error(send, 422, f"(body): {reason}", [FieldError("(body)", reason)])
                     return
@@ -168,9 +245,11 @@ def flat_routes(routes: list[Any]) -> list[Any]:
     return out
 
 
-def _is_json(ctype: str) -> bool:
-    media = ctype.split(";", 1)[0].strip()
-    return media == "application/json" or media.endswith("+json")
+def _may_be_json(ctype: str) -> bool:
+    """Whether a body of this Content-Type may be parsed as JSON somewhere: everything but multipart
+    (FastAPI reads application/json and application/*+json; the routes that parse by hand also
+    read text/json and a body without a type). Multipart fields holding JSON use `loads_bounded`."""
+    return not ctype.split(";", 1)[0].strip().startswith("multipart/")
 
 
 async def _read_all(receive: Receive, limit: int) -> bytes:

@@ -1,10 +1,13 @@
-"""Cursor pagination in ascending id order: stable while rows are added, O(limit) per page."""
+"""Cursor pagination in ascending id order: stable while rows are added, O(limit) per page.
+
+A cursor is the id of the last item of the previous page, in decimal (`CURSOR_PATTERN`): every
+string the OpenAPI schema admits is one, so a client that makes one up gets a page, not a 422
+(one past the largest id gets an empty page). Clients should still treat it as opaque.
+"""
 
 from __future__ import annotations
 
-import base64
-import binascii
-import json
+import re
 from typing import Any
 
 from sqlalchemy import Select
@@ -15,21 +18,20 @@ from app.api.schemas import MAX_ID
 
 DEFAULT_LIMIT = 50
 MAX_LIMIT = 200
+#: What a cursor may be: up to 10 decimal digits (an id is at most 2^31 - 1).
+CURSOR_PATTERN = r"^[0-9]{1,10}$"
+_CURSOR = re.compile(CURSOR_PATTERN)
 
 
 def encode_cursor(last_id: int) -> str:
-    return base64.urlsafe_b64encode(json.dumps({"after": last_id}).encode()).decode().rstrip("=")
+    return str(last_id)
 
 
 def decode_cursor(cursor: str) -> int:
-    try:
-        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
-        after = json.loads(raw)["after"]
-    except (binascii.Error, ValueError, KeyError, TypeError, UnicodeDecodeError):
-        raise field_error(422, "cursor", "not a cursor returned by this API") from None
-    if not isinstance(after, int) or isinstance(after, bool) or not 0 <= after <= MAX_ID:
+    """The id after which the page starts; a cursor past every id is clamped (an empty page)."""
+    if not _CURSOR.match(cursor):  # the query's pattern has refused it already; this is for other callers
         raise field_error(422, "cursor", "not a cursor returned by this API")
-    return after
+    return min(int(cursor), MAX_ID)
 
 
 def paginate(session: Session, stmt: Select[Any], id_column: Any, limit: int, cursor: str | None,

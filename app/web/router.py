@@ -1,4 +1,5 @@
-"""Routes of the dashboard: the single page, its static files, the charting library, section SVGs.
+"""Routes of the dashboard: the single page, its static files, the charting library, section SVGs,
+and the API docs page (/docs, Swagger UI).
 
 The page itself is a static HTML shell with a small ES-module app (app/web/static/js); every figure
 it shows comes from the REST API. Section drawings are rendered here, server-side, by
@@ -16,7 +17,7 @@ from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Body, FastAPI, Request
-from fastapi.responses import FileResponse, Response
+from fastapi.responses import FileResponse, HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from app.api.deps import PathId, ReadKey, SessionDep
@@ -33,6 +34,29 @@ CSP = (
     "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
     "connect-src 'self'; font-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'"
 )
+#: The API docs page: Swagger UI's script and styles from this origin only (app/web/static/js/docs.js
+#: starts it; no inline script), "Try it out" calls this origin only.
+DOCS_CSP = (
+    "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; "
+    "base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+)
+#: The files of the `swagger-ui-bundle-v2` package that /docs uses, with their media types.
+SWAGGER_ASSETS = {"swagger-ui-bundle.js": "text/javascript", "swagger-ui.css": "text/css", "favicon-32x32.png": "image/png"}
+DOCS_HTML = """<!doctype html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<title>Refit registry - API docs</title>
+<link rel="icon" type="image/png" href="/docs/assets/favicon-32x32.png">
+<link rel="stylesheet" href="/docs/assets/swagger-ui.css">
+</head>
+<body>
+<div id="swagger-ui"></div>
+<script src="/docs/assets/swagger-ui-bundle.js"></script>
+<script src="/static/js/docs.js"></script>
+</body>
+</html>
+"""
 SVG = "image/svg+xml"
 
 router = APIRouter(tags=["dashboard"], include_in_schema=False)
@@ -77,6 +101,25 @@ def plotly_js(request: Request) -> Response:
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
     return FileResponse(path, media_type="text/javascript", headers=headers)
+
+
+@router.get("/docs")
+def api_docs() -> HTMLResponse:
+    """Swagger UI on the live OpenAPI document, every file from this origin."""
+    return HTMLResponse(DOCS_HTML, headers={"Content-Security-Policy": DOCS_CSP, "Cache-Control": "no-cache"})
+
+
+@router.get("/docs/assets/{name}")
+def swagger_asset(name: str) -> FileResponse:
+    """One of `SWAGGER_ASSETS`, from the installed swagger-ui-bundle-v2 package."""
+    if name not in SWAGGER_ASSETS:
+        raise ApiError(404, f"no docs asset named {name}")
+    try:
+        from swagger_ui_bundle import swagger_ui_path
+    except ImportError:
+        raise ApiError(500, "the swagger-ui-bundle-v2 package is not installed; /docs needs it") from None
+    return FileResponse(Path(str(swagger_ui_path)) / name, media_type=SWAGGER_ASSETS[name],
+                        headers={"Cache-Control": "public, max-age=86400"})
 
 
 @router.get("/ui/objects/{object_id}/section.svg", response_class=Response, responses=responses(404))

@@ -206,12 +206,13 @@ def list_objects(
     return objects_page(session, name, page.limit, page.cursor)
 
 
-@router.get("/{object_id}", response_model=ObjectOut, responses=responses(404))
+# `:int`: /objects/preview is not an object id, so GET /objects/preview answers 405 (Allow: POST), not 422
+@router.get("/{object_id:int}", response_model=ObjectOut, responses=responses(404))
 def get_object(object_id: PathId, session: SessionDep, _: ReadKey) -> JSONResponse:
     return JSONResponse(object_json(get_object_row(session, object_id)))
 
 
-@router.delete("/{object_id}", status_code=204, responses=responses(404, 409))
+@router.delete("/{object_id:int}", status_code=204, responses=responses(404, 409))
 def delete_object(object_id: PathId, session: SessionDep, _: WriteKey) -> Response:
     """Delete an object; 409 while a controller or an unfinished job uses it."""
     row = get_object_row(session, object_id)
@@ -233,7 +234,9 @@ def etcl_gains(
     object_id: PathId,
     session: SessionDep,
     _: ReadKey,
-    reference: Annotated[list[DbId], Query(min_length=1, max_length=16, description="Reference controller id (repeatable).")],
+    reference: Annotated[list[DbId], Query(min_length=1, max_length=16, description=(
+        "Reference controller id (repeatable). The schema cannot say which ids exist: an id with no "
+        "controller is a 422 naming `reference`."))],
     law: Annotated[Literal["theorem", "paper"], Query(description="theorem (eq. 13) or paper (eq. 14).")] = "theorem",
 ) -> EtclOut:
     """ETCL gains for this object, predicted from each reference controller's object and gains."""
