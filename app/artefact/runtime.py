@@ -14,13 +14,15 @@ onnxruntime and the standard library: an integrator can copy the two files next 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
+import struct
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import onnxruntime as ort
@@ -46,15 +48,94 @@ def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def read_verified(path: str | Path) -> tuple[dict[str, Any], dict[str, bytes]]:
-    """The manifest and every file of a bundle, after checking the format and each file's sha256."""
+#: Bounds on what a bundle may declare, checked against its central directory before anything is
+#: inflated (a 408 kB zip that inflates to 900 MB was refused only after inflating it). A bundle holds
+#: 6-8 members; its largest, policy.onnx or a safetensors file, is under 5 MiB for the largest network
+#: the registry accepts (2^20 parameters, app/registry/agent_layout.py).
+MAX_BUNDLE_BYTES = 64 << 20
+MAX_MEMBERS = 32
+MAX_MEMBER_BYTES = 32 << 20
+MAX_TOTAL_BYTES = 64 << 20
+#: Deflate squeezes JSON and text 5-20x and float weights hardly at all; a member above RATIO_FLOOR that
+#: claims more than MAX_RATIO is a bomb, not a controller.
+MAX_RATIO = 100
+RATIO_FLOOR = 1 << 20
+_END_RECORD = struct.Struct("<4sHHHHIIH")  # the zip's end of central directory record
+
+
+def _check_directory(fp: BinaryIO, where: str) -> None:
+    """The bundle's size and what its end record declares (entries, directory size), before zipfile
+    parses the directory: a directory of a million entries would cost memory to parse."""
+    size = fp.seek(0, io.SEEK_END)
+    if size > MAX_BUNDLE_BYTES:
+        raise BundleError(f"{where}: {size:,} bytes; a bundle may have at most {MAX_BUNDLE_BYTES:,}")
+    tail = min(size, _END_RECORD.size + 0xFFFF)  # the record, then a comment of at most 64 KiB
+    fp.seek(size - tail)
+    data = fp.read(tail)
+    at = data.rfind(b"PK\x05\x06")
+    if at < 0 or len(data) - at < _END_RECORD.size:
+        raise BundleError(f"{where}: not a readable bundle (no zip directory)")
+    _, _, _, _, entries, directory_bytes, _, _ = _END_RECORD.unpack_from(data, at)
+    if entries > MAX_MEMBERS or directory_bytes > MAX_MEMBERS * 1024:
+        raise BundleError(f"{where}: declares {entries:,} entries in {directory_bytes:,} bytes of directory; a bundle "
+                          f"has at most {MAX_MEMBERS} (refused before reading them)")
+    fp.seek(0)
+
+
+def _check_members(infos: list[zipfile.ZipInfo], where: str) -> None:
+    """Every member's declared size, compression and ratio, against the bounds, before inflating one."""
+    if len(infos) > MAX_MEMBERS:
+        raise BundleError(f"{where}: {len(infos)} entries; a bundle has at most {MAX_MEMBERS}")
+    names = [i.filename for i in infos]
+    if len(set(names)) != len(names):
+        raise BundleError(f"{where}: names {sorted({n for n in names if names.count(n) > 1})[0]} twice")
+    total = 0
+    for info in infos:
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise BundleError(f"{where}: {info.filename} uses compression method {info.compress_type}; a bundle is stored or deflated")
+        if info.file_size > MAX_MEMBER_BYTES:
+            raise BundleError(f"{where}: {info.filename} declares {info.file_size:,} bytes uncompressed; a bundle member "
+                              f"may have at most {MAX_MEMBER_BYTES:,} (refused before inflating)")
+        ratio = info.file_size / max(info.compress_size, 1)
+        if info.file_size > RATIO_FLOOR and ratio > MAX_RATIO:
+            raise BundleError(f"{where}: {info.filename} would inflate {ratio:,.0f}x ({info.compress_size:,} -> "
+                              f"{info.file_size:,} bytes); at most {MAX_RATIO}x is accepted (refused before inflating)")
+        total += info.file_size
+    if total > MAX_TOTAL_BYTES:
+        raise BundleError(f"{where}: declares {total:,} bytes uncompressed in all; a bundle may have at most "
+                          f"{MAX_TOTAL_BYTES:,} (refused before inflating)")
+
+
+def _inflate(zf: zipfile.ZipFile, info: zipfile.ZipInfo, where: str) -> bytes:
+    """One member, read to at most its declared size (+1 to notice a member that inflates past it)."""
+    with zf.open(info) as f:
+        data = f.read(info.file_size + 1)
+    if len(data) != info.file_size:
+        raise BundleError(f"{where}: damaged bundle ({info.filename} inflates to other than its declared {info.file_size:,} bytes)")
+    return data
+
+
+def read_verified(path: str | Path | BinaryIO) -> tuple[dict[str, Any], dict[str, bytes]]:
+    """The manifest and every file of a bundle, after checking the format and each file's sha256.
+
+    What the zip declares (size, entries, each member's size and compression ratio) is checked against
+    the bounds above before anything is inflated, and each member is inflated to at most its declared
+    size, so a zip bomb costs milliseconds and no memory."""
+    where = str(path) if isinstance(path, (str, Path)) else "bundle"
     try:
-        with zipfile.ZipFile(path) as zf:
-            files = {name: zf.read(name) for name in zf.namelist() if not name.endswith("/")}
+        with contextlib.ExitStack() as stack:
+            fp = stack.enter_context(open(path, "rb")) if isinstance(path, (str, Path)) else path
+            _check_directory(fp, where)
+            zf = stack.enter_context(zipfile.ZipFile(fp))
+            infos = [i for i in zf.infolist() if not i.is_dir()]
+            _check_members(infos, where)
+            files = {i.filename: _inflate(zf, i, where) for i in infos}
+    except BundleError:
+        raise
     except (zipfile.BadZipFile, OSError, zipfile.LargeZipFile) as exc:
-        raise BundleError(f"{path}: not a readable bundle ({exc})") from None
+        raise BundleError(f"{where}: not a readable bundle ({exc})") from None
     except Exception as exc:  # zlib errors and CRC mismatches of a damaged member
-        raise BundleError(f"{path}: damaged bundle ({exc})") from None
+        raise BundleError(f"{where}: damaged bundle ({exc})") from None
     if MANIFEST not in files or MANIFEST_DIGEST not in files:
         raise BundleError(f"{path}: no {MANIFEST} or {MANIFEST_DIGEST}")
     if files[MANIFEST_DIGEST].strip() != sha256(files[MANIFEST]).encode():
