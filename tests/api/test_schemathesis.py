@@ -46,11 +46,26 @@ def fuzz_server(request, tmp_path_factory):
 
 load_all_checks()
 #: Every check schemathesis has (server errors; conformance of status, content type, headers and body;
-#: negative data rejected, missing headers, unsupported methods, Allow, use after free, availability,
-#: ignored auth, object-level authorisation) but positive_data_acceptance: a geometry the schema admits
-#: can still fail the checks no JSON schema can say (a clearance wider than the part), and that is a 422
-#: naming the field by contract.
-CHECKS = [c for c in REGISTERED_CHECKS.get_all() if c.__name__ != "positive_data_acceptance"]
+#: negative data rejected, positive data accepted, missing headers, unsupported methods, Allow, use
+#: after free, availability, ignored auth, object-level authorisation).
+CHECKS = REGISTERED_CHECKS.get_all()
+#: Operations whose input the schema cannot fully describe, so positive_data_acceptance is left out
+#: there: a geometry the schema admits can still fail the checks no JSON schema can say (a clearance
+#: wider than the part), an id given in a body or a `reference` must exist, and a key's `expires_at`
+#: must be in the future (no JSON schema says "after now"). Their 422 names the
+#: field by contract, and each operation documents it. Everywhere else (cursors included) every
+#: value the schema admits is accepted.
+SEMANTIC_422 = {
+    ("POST", "/api/v1/objects"), ("POST", "/api/v1/objects/preview"), ("POST", "/api/v1/controllers"),
+    ("POST", "/api/v1/reconfigurations"), ("GET", "/api/v1/objects/{object_id}/etcl"),
+    ("POST", "/api/v1/controllers/{controller_id}/train"), ("POST", "/api/v1/keys"),
+}
+
+
+def _checks(op) -> list:  # noqa: ANN001
+    if (op.method.upper(), op.path) in SEMANTIC_422:
+        return [c for c in CHECKS if c.__name__ != "positive_data_acceptance"]
+    return CHECKS
 
 
 def test_api_conforms_to_its_schema(fuzz_server):
@@ -69,7 +84,8 @@ def test_api_conforms_to_its_schema(fuzz_server):
         @settings(max_examples=MAX_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), database=None,
                   derandomize=FUZZ_SEED is None)
         def run(case):
-            case.call_and_validate(base_url=fuzz_server.base_url, headers={"X-API-Key": BOOTSTRAP_KEY}, checks=CHECKS, timeout=30)
+            case.call_and_validate(base_url=fuzz_server.base_url, headers={"X-API-Key": BOOTSTRAP_KEY}, checks=_checks(op),
+                                   timeout=30)
 
         if FUZZ_SEED is not None:
             run = seed(FUZZ_SEED)(run)
