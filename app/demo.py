@@ -38,6 +38,9 @@ GROUP, TARGET_LABEL = "A", 5
 EPISODES = int(os.environ.get("REFIT_DEMO_EPISODES", "120"))
 SERVE_PORT = int(os.environ.get("REFIT_DEMO_PORT", "8000"))
 EVAL_STARTS = int(os.environ.get("REFIT_DEMO_EVAL_STARTS", "100"))
+#: the gain-schedule search's budget and the constant scan's starts (step 14; the API's defaults)
+SCHEDULE_EPISODES = int(os.environ.get("REFIT_DEMO_SCHEDULE_EPISODES", "480"))
+SCAN_STARTS = int(os.environ.get("REFIT_DEMO_SCAN_STARTS", "16"))
 console = Console(width=None if sys.stdout.isatty() else 120)
 
 
@@ -96,8 +99,10 @@ def follow(client: httpx.Client, job_id: int) -> dict:
                             continue
                         job = json.loads(line[6:])
                         live = (job.get("result") or {}).get("live") or {}
-                        note = (f"episode {live['episode']}/{live['episodes']}, return {live['last_return']:.1f}"
-                                if "episode" in live else (job.get("message") or ""))
+                        if job.get("stage") == "transfer" and "episode" in live:
+                            note = f"episode {live['episode']}/{live['episodes']}, return {live['last_return']:.1f}"
+                        else:
+                            note = job.get("message") or ""
                         bar.update(task, completed=job["progress"], stage=job.get("stage") or job["state"], note=note)
                 if job.get("state") in ("succeeded", "failed", "cancelled"):
                     return job
@@ -106,17 +111,30 @@ def follow(client: httpx.Client, job_id: int) -> dict:
 
 
 def report_evaluation(ev: dict) -> None:
-    """The policy against the constant controllers on the same seeded starts, and the champion (step 8)."""
-    rows = [("policy", ev)] + list((ev.get("baselines") or {}).items())
-    t = Table(title=f"evaluation over {ev['starts']} seeded starts (champion: {ev.get('champion', 'policy')}, the bundle)")
+    """The policy, the constant controllers and the searched schedule on the same seeded starts, and the
+    champion (steps 8 and 14): what ships, and by how much it beats the best constant."""
+    rows = ([("policy", ev)] if "mean_return" in ev else []) + list((ev.get("baselines") or {}).items())
+    baselines = ev.get("baselines") or {}
+    starts = ev.get("starts") or next(iter(baselines.values()))["starts"]
+    t = Table(title=f"evaluation over {starts} seeded starts (return: a penalty, higher is better; "
+                    f"champion: {ev.get('champion', 'policy')}, the bundle)")
     for col in ("controller", "gain scale", "mean return", "success", "mean |F| N", "peak |F| N", "hold RMS |F| N"):
         t.add_column(col, justify="right")
     for name, e in rows:
         hold = e.get("end_force_rms_n")
-        t.add_row(name, f"x{e['gain_scale']:g}" if "gain_scale" in e else "adaptive", f"{e['mean_return']:.2f}",
+        kind = f"x{e['gain_scale']:.3g}" if "gain_scale" in e else ("scheduled" if name == "schedule" else "adaptive")
+        t.add_row(name, kind, f"{e['mean_return']:.2f}",
                   f"{e['success_rate']:.0%}", f"{e['mean_force_n']:.3f}", f"{e['peak_force_n']:.2f}",
                   f"{hold:.3f}" if hold is not None else "-")
     console.print(t)
+    console.print(f"champion rule: {ev.get('champion_rule', 'the highest mean return')}")
+    d = ev.get("vs_best_constant")
+    if d:
+        console.print(f"[bold]ships {ev['champion']}[/]: {d['mean_difference']:+.2f} return per insertion over the best constant "
+                      f"({100 * (d['relative'] or 0):+.1f} %, 90 % interval {d['interval_90'][0]:+.2f} to {d['interval_90'][1]:+.2f}), "
+                      f"better on {d['fraction_better']:.0%} of the {d['starts']} starts")
+    elif ev.get("champion") == "best_constant":
+        console.print("[bold]ships the best constant[/]: nothing searched or learned beat it on these starts")
 
 
 def report(client: httpx.Client, job: dict, base: str) -> None:
@@ -143,6 +161,18 @@ def report(client: httpx.Client, job: dict, base: str) -> None:
             w.add_row(name, *[f"{v:.2f}" for v in row])
         console.print(w)
     report_evaluation(result["evaluation"])
+    from app.presets import preset
+
+    sched = (result["evaluation"].get("baselines") or {}).get("schedule")
+    if sched:
+        from app.control.schedule import GainSchedule
+        from app.sim.plots import schedule_plot
+
+        best = result["evaluation"]["baselines"]["best_constant"]["gain_scale"]
+        png = schedule_plot(GainSchedule.from_dict(sched["schedule"]), DEMO_DIR / "schedule.png",
+                            title=f"{preset(GROUP, TARGET_LABEL).name}: searched gain schedule",
+                            best_constant=best)
+        console.print(f"the searched schedule (gain scale against contact force): {png.relative_to(ROOT)}")
     cid = result["controller_id"]
     r = client.get(f"/api/v1/controllers/{cid}/artefact")
     r.raise_for_status()
@@ -175,7 +205,8 @@ def main() -> None:
                        if c["name"].startswith(f"{GROUP}") and c["agent"]]
             console.print(f"target {obj['name']} (object {obj['id']}); sources: {', '.join(c['name'] for c in sources)}")
             body = {"target_object_id": obj["id"], "source_controller_ids": [c["id"] for c in sources],
-                    "method": "wdpd", "episodes": EPISODES, "seed": 0, "eval_starts": EVAL_STARTS}
+                    "method": "wdpd", "episodes": EPISODES, "seed": 0, "eval_starts": EVAL_STARTS,
+                    "schedule_episodes": SCHEDULE_EPISODES, "scan_starts": SCAN_STARTS}
             job = client.post("/api/v1/reconfigurations", json=body,
                               headers={"Idempotency-Key": "demo-A5"}).raise_for_status().json()
             console.print(f"job {job['id']} queued")

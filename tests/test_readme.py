@@ -31,7 +31,8 @@ pytestmark = pytest.mark.slow
 #: Smaller budgets than the README's, applied to every command.
 BUDGETS = [(r"--episodes \d+", "--episodes 2"), (r"--seeds \d+", "--seeds 1"),
            (r'"episodes": \d+', '"episodes": 2'), (r'"eval_starts": \d+', '"eval_starts": 2'),
-           (r'"similarity_samples": \d+', '"similarity_samples": 2')]
+           (r'"similarity_samples": \d+', '"similarity_samples": 2'), (r'"schedule_episodes": \d+', '"schedule_episodes": 16'),
+           (r'"scan_starts": \d+', '"scan_starts": 1')]
 #: Options appended to commands that start so: fewer evaluation starts, the experiment's output in the
 #: test's folder (not docs/results/), a warm-up that fits 2 episodes (Fig. 8's runs need more than 10).
 EXTRA = {
@@ -155,6 +156,7 @@ def test_quick_start_make_demo_then_the_printed_way_back_to_the_dashboard(blocks
 
     port = free_port()
     shell = Shell(REPO, newcomer_env(REFIT_DEMO_DIR=str(demo_dir), REFIT_DEMO_EPISODES="2", REFIT_DEMO_EVAL_STARTS="2",
+                                     REFIT_DEMO_SCHEDULE_EPISODES="0", REFIT_DEMO_SCAN_STARTS="1",
                                      REFIT_DEMO_PORT=str(port)))
     shell.logs = tmp_path
     ran = []

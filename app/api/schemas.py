@@ -150,10 +150,11 @@ class ReconfigurationCreate(BaseModel):
     source_controller_ids: list[DbId] | None = Field(
         None, min_length=1, max_length=64, description="Default: every source controller in the registry."
     )
-    method: Literal["wdpd", "equal", "most", "least", "direct"] = Field(
+    method: Literal["wdpd", "equal", "most", "least", "direct", "schedule"] = Field(
         "wdpd",
         description="wdpd: weighted dimensional policy distillation (the paper's method); the baselines of the "
-        "paper's Fig. 8: equal weights, only the most / least similar source, direct training (no transfer).",
+        "paper's Fig. 8: equal weights, only the most / least similar source, direct training (no transfer); "
+        "schedule: the gain-schedule search alone (no similarity, no policy: the fastest job).",
     )
     law: Literal["theorem", "paper"] = Field("theorem", description="The ETCL law for the gains.")
     episodes: int = Field(200, ge=1, le=100_000)
@@ -167,6 +168,12 @@ class ReconfigurationCreate(BaseModel):
     )
 
 
+    schedule_episodes: int = Field(
+        480, ge=0, le=20_000, description="Episodes of the gain-schedule search (CMA-ES) that runs beside the "
+        "learner (step 14); 0: no search (the paper's stages alone). The constant scan's 144 episodes come on top.")
+    scan_starts: int = Field(
+        16, ge=1, le=256, description="Seeded starts per scale of the constant scan (x1/8 to x2 of the ETCL gains), "
+        "which picks the best constant and measures the stable limit that bounds the schedule.")
 class JobOut(BaseModel):
     id: int
     kind: Literal["reconfigure", "train"]

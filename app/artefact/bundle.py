@@ -7,8 +7,9 @@ One zip file:
   units; control period, feed, saturation and limits; reward coefficients; lineage (sources,
   similarity weights, job); evaluation; library versions; the sha256 of every other file.
 - `policy.onnx`: raw observation (N, 12) in, revision factors (N, 6) out; normalisation and
-  clipping inside the graph.
-- `policy.safetensors`: the actor's weights (for retraining).
+  clipping inside the graph. What ships (`policy.kind`): the learned actor, a gain schedule
+  (step 14: the schedule's function of the contact force as the graph) or a constant (action zero).
+- `policy.safetensors`: the actor's weights (for retraining), or the schedule's parameters.
 - `ros2_controllers.yaml`: the gains as a ros2_control admittance-style parameter file with bounds.
 - `README.md`: what the controller is for and how to run it.
 - `manifest.sha256`: the sha256 of manifest.json's bytes (the manifest covers the rest).
@@ -105,7 +106,7 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def ros2_yaml(gains: dict[str, float], cfg: ControllerConfig) -> str:
+def ros2_yaml(gains: dict[str, float], cfg: ControllerConfig, shipped: str = "the constant-gain (ETCL) controller") -> str:
     """ros2_control admittance-style parameters: per axis the compliance K, its bounds, and the damping
     D = T / K of the equivalent admittance (force -> velocity) for controllers that take damping."""
     t = cfg.control_period_s
@@ -132,19 +133,19 @@ def ros2_yaml(gains: dict[str, float], cfg: ControllerConfig) -> str:
         }
     }
     header = ("# Refit MHCC controller gains as ros2_control admittance-style parameters.\n"
-              "# The learned policy (policy.onnx) revises each compliance within [min, max] = [0, 2] x K at run time;\n"
-              "# without it these are the constant-gain (ETCL) controller.\n")
+              f"# What ships: {shipped}.\n"
+              "# policy.onnx revises each compliance within [min, max] = [0, 2] x K at run time (K_eff = (1 + a) K).\n")
     return header + yaml.safe_dump(params, sort_keys=False)
 
 
 def _readme(manifest: dict) -> str:
     obj = manifest["object"]
-    ev = manifest.get("evaluation") or {}
+    ev = shipped_evaluation(manifest.get("evaluation") or {})
     lines = [
         f"# Refit controller for `{obj['name']}`",
         "",
-        "A force-guided peg-in-hole controller (model-hybrid compliance control): ETCL gains for this",
-        "cross-section, adapted at every control period by a policy transferred with WDPD.",
+        "A force-guided peg-in-hole controller (model-hybrid compliance control) for this cross-section.",
+        f"What ships: {manifest['policy']['summary']}.",
         "",
         "## Run it",
         "```python",
@@ -164,13 +165,22 @@ def _readme(manifest: dict) -> str:
         f"normalisation and clipping are inside the graph); output `{ONNX_OUTPUT}` float32 (N, 6) = revision",
         "factors a in [-1, 1] for x, y, z, alpha, beta, gamma; K_eff = (1 + a) * K.",
         "",
-        "## Evaluation in simulation",
+        "## Evaluation in simulation (of what ships)",
         f"success rate {ev.get('success_rate', float('nan')):.0%} over {ev.get('starts', '?')} seeded starts, "
-        f"mean contact force {ev.get('mean_force_n', float('nan')):.2f} N",
+        f"mean return {ev.get('mean_return', float('nan')):.2f} (a penalty: higher is better), "
+        f"mean contact force {ev.get('mean_force_n', float('nan')):.3f} N, mean peak {ev.get('peak_force_n', float('nan')):.3f} N",
         "",
         "Every file's sha256 is in manifest.json; `refit artefact verify` checks them.",
     ]
     return "\n".join(lines) + "\n"
+
+
+def shipped_evaluation(evaluation: dict) -> dict:
+    """The evaluation of the controller that ships (the champion's), not of the policy it may have beaten."""
+    champion = evaluation.get("champion", "policy")
+    if champion != "policy" and champion in (evaluation.get("baselines") or {}):
+        return evaluation["baselines"][champion]
+    return evaluation
 
 
 def simulation_specs(obj: dict, gains: dict) -> tuple[ControllerConfig, ObservationScale, dict]:
@@ -184,6 +194,20 @@ def simulation_specs(obj: dict, gains: dict) -> tuple[ControllerConfig, Observat
         env.close()
 
 
+def _zero_actor() -> nn.Module:
+    """An actor whose action is exactly zero (a constant-gain controller without any agent)."""
+
+    class Zero(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.register_buffer("zero", torch.zeros(6))
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return x[:, :6] * 0.0 + self.zero
+
+    return Zero()
+
+
 def safetensors_bytes(module: nn.Module) -> bytes:
     from safetensors.torch import save
 
@@ -195,9 +219,11 @@ def canonical_sha256(obj: Any) -> str:
 
 
 def build_bundle(
-    agent_dir: str | Path,
+    agent_dir: str | Path | None,
     out_path: str | Path,
     *,
+    record: dict | None = None,
+    schedule: dict | None = None,
     lineage: dict | None = None,
     evaluation: dict | None = None,
     controller: ControllerConfig | None = None,
@@ -212,13 +238,36 @@ def build_bundle(
     `constant` = {"gains": {...}, "name": str, "gain_scale": float} packages a constant-gain
     controller instead (step 8: when a constant controller beat the policy): the same bundle format,
     those gains, and a policy whose action is zero (the actor's output layer zeroed, so tanh(0) = 0
-    exactly), said in the manifest's `policy.kind`.
+    exactly), said in the manifest's `policy.kind`. `schedule` (a `GainSchedule` dict) packages a gain
+    schedule: the ETCL gains of `record` and the schedule as the graph. Without an agent (`agent_dir`
+    None: a schedule search alone) `record` gives the object and gains.
     """
-    agent = load_agent(agent_dir)
-    record = agent.record
+    from app.control.schedule import GainSchedule, schedule_actor
+
+    if agent_dir is not None:
+        agent = load_agent(agent_dir)
+        record, actor = agent.record, agent.actor
+    elif record is None or (schedule is None and constant is None):
+        raise ValueError("build_bundle: without an agent, give the record and a schedule or a constant")
+    else:
+        actor = None
     gains = record["gains"] if constant is None else constant["gains"]
-    actor = agent.actor
-    if constant is not None:
+    if schedule is not None:
+        sched = GainSchedule.from_dict(schedule)
+        actor = schedule_actor(sched)
+        kind = {"kind": "schedule", "schedule": sched.to_dict(),
+                "summary": "a gain schedule (scales of the gains below as a function of the filtered contact force, "
+                           "found by CMA-ES search)"}
+    elif constant is not None:
+        kind = {"kind": "constant", "constant": {k: v for k, v in constant.items() if k != "gains"},
+                "summary": f"constant gains ({constant['name']}, x{constant['gain_scale']:.3g} of ETCL): the policy's action is always zero",
+                "why": "a constant-gain controller beat the learned policy on the same seeded starts: its action is always zero"}
+    else:
+        kind = {"kind": "learned", "summary": f"ETCL gains adapted at every control period by a policy learned with "
+                                              f"{record.get('method', 'DDPG')}"}
+    if constant is not None and actor is None:
+        actor = _zero_actor()
+    elif constant is not None:
         actor = copy.deepcopy(actor)
         last = [m for m in actor.modules() if isinstance(m, nn.Linear)][-1]
         with torch.no_grad():
@@ -229,10 +278,11 @@ def build_bundle(
         controller, observation_scale, env_config = controller or c, observation_scale or s, env_config or e
     divisors = observation_divisors(observation_scale, controller.depth_m)
     graph = PolicyGraph(actor, divisors, observation_scale.clip)
+    learned = constant is None and schedule is None
     files = {
         POLICY_ONNX: export_onnx(graph),
-        "policy.safetensors": (Path(agent_dir) / ACTOR_FILE).read_bytes() if constant is None else safetensors_bytes(actor),
-        "ros2_controllers.yaml": ros2_yaml(gains, controller).encode(),
+        "policy.safetensors": (Path(agent_dir) / ACTOR_FILE).read_bytes() if learned else safetensors_bytes(actor),
+        "ros2_controllers.yaml": ros2_yaml(gains, controller, kind["summary"]).encode(),
     }
     manifest = {
         "format": FORMAT,
@@ -258,9 +308,7 @@ def build_bundle(
         "network": record.get("network"),
         "policy": {"file": POLICY_ONNX, "input": {"name": ONNX_INPUT, "shape": ["N", 12], "dtype": "float32"},
                    "output": {"name": ONNX_OUTPUT, "shape": ["N", 6], "dtype": "float32"}, "opset": ONNX_OPSET,
-                   **({"kind": "learned"} if constant is None else
-                      {"kind": "constant", "constant": {k: v for k, v in constant.items() if k != "gains"},
-                       "why": "a constant-gain controller beat the learned policy on the same seeded starts: its action is always zero"})},
+                   **kind},
         "lineage": lineage or {"method": record.get("method"), "sources": record.get("sources", [])},
         "evaluation": evaluation if evaluation is not None else record.get("evaluation", {}),
         "libraries": _versions(),

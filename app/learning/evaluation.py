@@ -58,36 +58,75 @@ def evaluate_policy(env_fn: Callable[[], gym.Env], policy: Policy | None, starts
         "peak_force_n": float(np.mean(peaks)),
         "mean_steps": float(np.mean(steps)),
         "end_force_rms_n": float(np.mean(holds)) if holds else None,
+        "per_start": {"return": [float(r) for r in rets], "peak_force_n": [float(p) for p in peaks],
+                      "success": [bool(v) for v in succ]},
     }
 
 
-#: the best-constant search: scales of the ETCL gains tried on `BEST_CONSTANT_SEARCH_STARTS` starts of
-#: their own (after the evaluation's, so that the choice is not fitted to the starts it is judged on)
+#: the best-constant search when no constant scan is given (step 8's): scales of the ETCL gains tried on
+#: `BEST_CONSTANT_SEARCH_STARTS` starts of their own (after the evaluation's, so that the choice is not
+#: fitted to the starts it is judged on). Jobs use step 14's constant scan instead (`schedule_search`).
 BEST_CONSTANT_SCALES = (0.5, 0.71, 1.41, 2.0)
 BEST_CONSTANT_SEARCH_STARTS = 10
+#: the rule that picks what ships, stated where the result is shown
+CHAMPION_RULE = ("the highest mean return on the evaluation's seeded starts (never the search's), ties broken "
+                 "by the lower mean peak contact force")
 
 
-def constant_baselines(env_for: Callable[[Gains], Callable[[], gym.Env]], gains: Gains, starts: int, policy_eval: dict,
-                       on_start: Callable[[int, int], None] | None = None) -> dict:
-    """Step 8: the constant controller at the ETCL gains and at the best constant scale, on the policy's
-    seeded starts, and the champion of the three (the controller that ships).
+def champion_of(candidates: dict[str, dict]) -> str:
+    """The name of the candidate with the highest mean return, ties broken by the lower peak force."""
+    return max(candidates, key=lambda k: (candidates[k]["mean_return"], -candidates[k]["peak_force_n"]))
 
-    `env_for(gains)` makes an env factory with those gains. Returns {"baselines": {"constant_etcl",
-    "best_constant"}, "champion"}; the policy is champion only when it beats both constants.
+
+def paired_difference(a: dict, b: dict, resamples: int = 2000, seed: int = 0) -> dict:
+    """a - b on the same starts: mean return difference with a 90 % bootstrap interval, the relative gain
+    against |b|'s mean, and the fraction of starts where a is better."""
+    ra, rb = np.asarray(a["per_start"]["return"]), np.asarray(b["per_start"]["return"])
+    d = ra - rb
+    rng = np.random.default_rng(seed)
+    boot = d[rng.integers(0, len(d), (resamples, len(d)))].mean(axis=1)
+    lo, hi = np.quantile(boot, [0.05, 0.95])
+    return {"mean_difference": float(d.mean()), "interval_90": [float(lo), float(hi)],
+            "relative": float(d.mean() / abs(rb.mean())) if rb.mean() else None,
+            "fraction_better": float(np.mean(d > 0)), "starts": int(len(d))}
+
+
+def constant_baselines(env_for: Callable[[Gains], Callable[[], gym.Env]], gains: Gains, starts: int, policy_eval: dict | None,
+                       on_start: Callable[[int, int], None] | None = None, scan: dict | None = None,
+                       schedule: dict | None = None, schedule_eval: Callable[[], dict] | None = None) -> dict:
+    """The constant controller at the ETCL gains and at the best constant scale, the searched schedule
+    when there is one, and the policy when there is one, all on the same seeded starts; the champion
+    of them (the controller that ships, `CHAMPION_RULE`) and its paired difference to the best constant.
+
+    `env_for(gains)` makes an env factory with those gains. `scan` (a `ScanResult` dict) gives the
+    best scale; without it step 8's small search picks it. `schedule_eval()` evaluates the schedule
+    `schedule` (its dict) on the same starts. Returns {"baselines", "champion", "champion_rule",
+    "vs_best_constant"}.
     """
     etcl = evaluate_policy(env_for(gains), None, starts, on_start=on_start)
-    search = {s: evaluate_policy(env_for(gains.scaled(s)), None, BEST_CONSTANT_SEARCH_STARTS, first=starts)["mean_return"]
-              for s in (1.0, *BEST_CONSTANT_SCALES)}
-    scale = max(search, key=search.get)
+    if scan is not None:
+        scale = float(scan["best_scale"])
+        search_record = {"starts": scan["starts"], "seed_range": "search_seed(0...)", "stable_limit": scan["stable_limit"],
+                         "mean_return": {f"{r['scale']:.4g}": r["mean_return"] for r in scan["rows"]}}
+    else:
+        search = {s: evaluate_policy(env_for(gains.scaled(s)), None, BEST_CONSTANT_SEARCH_STARTS, first=starts)["mean_return"]
+                  for s in (1.0, *BEST_CONSTANT_SCALES)}
+        scale = max(search, key=search.get)
+        search_record = {"starts": BEST_CONSTANT_SEARCH_STARTS, "first_seed": evaluation_seed(starts),
+                         "mean_return": {f"{k:g}": v for k, v in sorted(search.items())}}
     best = etcl if scale == 1.0 else evaluate_policy(env_for(gains.scaled(scale)), None, starts, on_start=on_start)
-    best = {**best, "gain_scale": scale, "gains": gains.scaled(scale).as_dict(),
-            "search": {"starts": BEST_CONSTANT_SEARCH_STARTS, "first_seed": evaluation_seed(starts),
-                       "mean_return": {f"{k:g}": v for k, v in sorted(search.items())}}}
-    ret = {"policy": policy_eval["mean_return"], "constant_etcl": etcl["mean_return"], "best_constant": best["mean_return"]}
-    champion = "policy" if ret["policy"] > max(ret["constant_etcl"], ret["best_constant"]) else (
-        "best_constant" if ret["best_constant"] > ret["constant_etcl"] else "constant_etcl")
+    best = {**best, "gain_scale": scale, "gains": gains.scaled(scale).as_dict(), "search": search_record}
     baselines = {"constant_etcl": {**etcl, "gain_scale": 1.0, "gains": gains.as_dict()}, "best_constant": best}
-    return {"baselines": baselines, "champion": champion}
+    if schedule is not None and schedule_eval is not None:
+        baselines["schedule"] = {**schedule_eval(), "schedule": schedule, "gains": gains.as_dict()}
+    candidates = dict(baselines)
+    if policy_eval is not None:
+        candidates["policy"] = policy_eval
+    champion = champion_of(candidates)
+    out = {"baselines": baselines, "champion": champion, "champion_rule": CHAMPION_RULE}
+    if champion != "best_constant" and "per_start" in candidates[champion]:
+        out["vs_best_constant"] = paired_difference(candidates[champion], best)
+    return out
 
 
 def moving_average(returns: list[float], window: int = 10) -> np.ndarray:

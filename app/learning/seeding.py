@@ -20,6 +20,12 @@ def evaluation_seed(start: int) -> int:
     return 2_000_000_000 - int(start)
 
 
+def search_seed(start: int) -> int:
+    """Reset seed of start `start` of a schedule search or constant scan (step 14): a range of its own,
+    below the evaluation's (2e9 - k) and above the training seeds of any practical seed."""
+    return 1_500_000_000 + int(start)
+
+
 def make_generators(seed: int) -> tuple[np.random.Generator, torch.Generator]:
     """The exploration noise generator and the torch generator (network init, minibatch sampling)."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xD06]))

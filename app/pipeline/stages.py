@@ -1,6 +1,11 @@
 """The reconfiguration pipeline's stages as plain functions.
 
-    etcl -> similarity (one part per source, in parallel) -> transfer -> evaluate -> package
+    etcl -> similarity (one part per source, in parallel) -> transfer -> schedule -> evaluate -> package
+
+The schedule stage (step 14) scans constant scales of the ETCL gains (the best constant and the
+object's stable limit) and searches a bounded gain schedule with CMA-ES beside the paper's learner;
+`method = "schedule"` runs it alone (no similarity, no transfer), `schedule_episodes = 0` skips the
+search (the scan still runs: it is the best constant's search).
 
 Each stage reads what earlier stages wrote into `job.result`, writes its own key, and is safe to run
 twice: a stage whose key is present is skipped, training resumes from its checkpoint in the job's
@@ -24,14 +29,19 @@ from app.pipeline.context import PipelineContext
 from app.pipeline.sources import PipelineInputError, load_agent_from_store, load_controller, load_object
 from app.registry.models import Artefact, Controller, Job
 
-RECONFIGURE_STAGES = ("etcl", "similarity", "transfer", "evaluate", "package")
+RECONFIGURE_STAGES = ("etcl", "similarity", "transfer", "schedule", "evaluate", "package")
 TRAIN_STAGES = ("train", "evaluate", "store_agent")
 #: Fraction of the whole job at which each stage starts and ends (for the progress bar).
 SPANS = {
-    "etcl": (0.0, 0.02), "similarity": (0.02, 0.15), "transfer": (0.15, 0.85), "train": (0.0, 0.85),
-    "baseline": (0.85, 0.85),
-    "evaluate": (0.85, 0.97), "package": (0.97, 1.0), "store_agent": (0.97, 1.0),
+    "etcl": (0.0, 0.02), "similarity": (0.02, 0.15), "transfer": (0.15, 0.55), "train": (0.0, 0.85),
+    "baseline": (0.55, 0.55), "schedule": (0.55, 0.8),
+    "evaluate": (0.8, 0.97), "package": (0.97, 1.0), "store_agent": (0.97, 1.0),
 }
+#: how a controller's name says what shipped
+SHIPPED_LABEL = {"policy": "learned policy", "schedule": "gain schedule", "best_constant": "best constant gains",
+                 "constant_etcl": "ETCL gains"}
+#: the search budget a job gets when it names none (docs/results.md, "Step 14": the budget curve)
+DEFAULT_SCHEDULE_EPISODES = 480
 NEEDS_SIMILARITY = ("wdpd", "most", "least")
 TEST_TRACE_POINTS = 400
 
@@ -248,6 +258,50 @@ def run_train(ctx: PipelineContext, job: JobView) -> None:
     set_result(ctx, job.id, "training", _training_record("ddpg", res, cfg))
 
 
+# -------------------------------------------------------------------------------------- schedule
+
+
+def search_processes(ctx: PipelineContext) -> int:
+    """Processes the schedule search's episodes run on (REFIT_SEARCH_PROCESSES; default: the cores, at most 4)."""
+    import os
+
+    n = getattr(ctx.settings, "search_processes", 0) or min(4, os.cpu_count() or 1)
+    return max(1, int(n))
+
+
+def run_schedule(ctx: PipelineContext, job: JobView) -> None:
+    """The constant scan and the schedule search (CMA-ES), resuming from the job's checkpoint."""
+    from app.learning.schedule_episodes import ScheduleEpisodes
+    from app.learning.schedule_search import ScanConfig, ScheduleSearchConfig, constant_scan, search_schedule
+
+    target = load_object(ctx.db, job.target_object_id)
+    episodes = int(job.params.get("schedule_episodes", DEFAULT_SCHEDULE_EPISODES))
+    cfg = ScheduleSearchConfig(episodes=episodes, seed=int(job.params.get("seed", 0)))
+    t0 = time.monotonic()
+
+    def on_generation(done: int, total: int, record: dict) -> bool:
+        eta = (time.monotonic() - t0) / max(done, 1) * (total - done)
+        live = {"schedule_episode": done, "schedule_episodes": total, "best_fitness": record["best_fitness"], "eta_s": eta}
+        jobs.update_result(ctx.db, job.id, lambda r: r.__setitem__("live", live))
+        jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="schedule",
+                       progress=progress("schedule", 0.2 + 0.8 * done / max(total, 1)),
+                       message=f"schedule search: {done}/{total} episodes, best objective {record['best_fitness']:.2f}, "
+                               f"about {eta:.0f} s left")
+        return True
+
+    checkpoint = ctx.job_dir(job.id) / "schedule-checkpoint"
+    with ScheduleEpisodes(target.to_dict(), job_gains(job).as_dict(), processes=search_processes(ctx)) as run:
+        scan_cfg = ScanConfig(starts=int(job.params.get("scan_starts", ScanConfig.starts)))
+        scan = None if (checkpoint / "schedule_search.json").is_file() else constant_scan(run, scan_cfg)
+        jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="schedule", progress=progress("schedule", 0.2),
+                       message="constant scan done" if scan else "resuming the schedule search")
+        res = search_schedule(run, cfg, scan_cfg, checkpoint_dir=checkpoint, on_generation=on_generation, scan=scan)
+    out = res.to_dict()
+    out["config"] = cfg.to_dict()
+    out["searched"] = episodes > 0
+    set_result(ctx, job.id, "schedule", out)
+
+
 # ------------------------------------------------------------------------------------ evaluation
 
 
@@ -277,10 +331,11 @@ def _trace(env_fn, policy, seed: int) -> dict:
 
 
 def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
+    from app.control.schedule import GainSchedule
     from app.learning.agent import load_agent
     from app.learning.evaluation import constant_baselines, evaluate_policy
 
-    agent = load_agent(ctx.job_dir(job.id) / "agent")
+    agent = load_agent(ctx.job_dir(job.id) / "agent") if has_agent(job) else None
     if job.kind == "train":
         src = load_controller(ctx.db, job.params["controller_id"])
         obj, gains = src.assembly.to_dict(), src.gains
@@ -296,14 +351,39 @@ def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
     def on_baseline_start(k: int, n: int) -> None:  # renews the lease; the progress stays where it is
         jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message=f"constant-gain baselines {k}/{n}")
 
-    evaluation = evaluate_policy(env_fn, agent.act, starts, on_start=on_start)
+    evaluation = evaluate_policy(env_fn, agent.act, starts, on_start=on_start) if agent is not None else {}
     if job.kind == "train":
         evaluation["baselines"] = {"constant_etcl": evaluate_policy(env_fn, None, starts, on_start=on_baseline_start)}
     else:
-        evaluation.update(constant_baselines(lambda g: env_factory(obj, g), gains, starts, evaluation, on_baseline_start))
+        sched = job.result.get("schedule") or {}
+        schedule = GainSchedule.from_dict(sched["schedule"]) if sched.get("searched") else None
+        evaluation.update(constant_baselines(
+            lambda g: env_factory(obj, g), gains, starts, evaluation if agent is not None else None, on_baseline_start,
+            scan=sched.get("scan"), schedule=schedule.to_dict() if schedule else None,
+            schedule_eval=(lambda: evaluate_policy(env_fn, schedule.action, starts, on_start=on_baseline_start))
+            if schedule else None))
     jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message="recording a test episode")
     set_result(ctx, job.id, "evaluation", evaluation)
-    set_result(ctx, job.id, "test_episode", _trace(env_fn, agent.act, seed=0))
+    set_result(ctx, job.id, "test_episode", _trace(env_fn, shipped_policy(job.kind, evaluation, agent), seed=0))
+
+
+def has_agent(job: JobView) -> bool:
+    """Whether the job trains an agent (every method but the schedule search alone)."""
+    return job.kind == "train" or job.params.get("method", "wdpd") != "schedule"
+
+
+def shipped_policy(kind: str, evaluation: dict, agent) -> Callable:
+    """The policy of what ships (the champion), for the test episode's plots: what the user sees is what ships."""
+    from app.control.schedule import GainSchedule
+
+    champion = evaluation.get("champion", "policy")
+    if kind == "train" or champion == "policy":
+        return agent.act
+    base = evaluation["baselines"][champion]
+    if champion == "schedule":
+        return GainSchedule.from_dict(base["schedule"]).action
+    scale = float(base["gain_scale"])
+    return lambda obs: np.full(6, scale - 1.0, np.float32) * np.array([1, 1, 1, 1, 1, 0], np.float32)
 
 
 # ------------------------------------------------------------------------------------- packaging
@@ -343,25 +423,35 @@ def run_package(ctx: PipelineContext, job: JobView) -> None:
     jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message="building the controller bundle")
     evaluation = job.result.get("evaluation", {})
     champion = evaluation.get("champion", "policy")
-    constant = None
-    if champion != "policy":  # step 8: never ship worse than a constant controller
+    constant = schedule = None
+    if champion in ("constant_etcl", "best_constant"):  # step 8: never ship worse than a constant controller
         base = evaluation["baselines"][champion]
         constant = {"name": champion, "gain_scale": base["gain_scale"], "gains": base["gains"]}
+    elif champion == "schedule":  # step 14: the searched gain schedule won
+        schedule = evaluation["baselines"]["schedule"]["schedule"]
     lineage["champion"] = champion
-    build_bundle(agent_dir, bundle_path, lineage=lineage, evaluation=evaluation, constant=constant)
+    target = load_object(ctx.db, job.target_object_id).to_dict()
+    record = None if has_agent(job) else {"object": target, "gains": job.result["etcl"]["gains"], "method": "schedule search"}
+    build_bundle(agent_dir if has_agent(job) else None, bundle_path, record=record, lineage=lineage,
+                 evaluation=evaluation, constant=constant, schedule=schedule)
     jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message="storing the controller bundle")
     with ctx.db.session() as s:
         existing = s.query(Controller).filter_by(parent_job_id=job.id).one_or_none()
         if existing is None:
-            actor, critic, record = _put_agent(ctx, s, agent_dir)
+            actor = critic = None
+            network = None
+            if has_agent(job):
+                actor, critic, agent_record = _put_agent(ctx, s, agent_dir)
+                network = agent_record["network"]
             bundle = _put_file(ctx, s, bundle_path, "application/zip")
             s.flush()
-            name = record["object"]["name"]
             existing = Controller(
-                object_id=job.target_object_id, kind="reconfigured", name=f"{name} ({lineage['method']}, job {job.id})",
+                object_id=job.target_object_id, kind="reconfigured",
+                name=f"{target['name']} ({SHIPPED_LABEL.get(champion, champion)}, job {job.id})",
                 gains=constant["gains"] if constant else job.result["etcl"]["gains"], actor_digest=actor, critic_digest=critic,
                 bundle_digest=bundle,
-                metrics={"evaluation": job.result.get("evaluation", {}), "network": record["network"]},
+                metrics={"evaluation": evaluation, "network": network, "shipped": champion,
+                         **({"schedule": schedule} if schedule else {})},
                 parent_job_id=job.id, source_controller_ids=list(job.params["source_controller_ids"]),
             )
             s.add(existing)
@@ -392,12 +482,14 @@ STAGE_FUNCTIONS: dict[str, Callable[[PipelineContext, JobView], None]] = {
     "transfer": run_transfer,
     "baseline": run_baseline,
     "train": run_train,
+    "schedule": run_schedule,
     "evaluate": run_evaluate,
     "package": run_package,
     "store_agent": run_store_agent,
 }
 #: The result key whose presence marks a stage done.
 DONE_KEY = {"etcl": "etcl", "similarity": "similarity", "transfer": "training", "baseline": "baseline",
+            "schedule": "schedule",
             "train": "training",
             "evaluate": "test_episode", "package": "controller_id", "store_agent": "controller_id"}
 
@@ -408,6 +500,8 @@ def stages_of(job: JobView) -> tuple[str, ...]:
     out = list(RECONFIGURE_STAGES)
     if job.params.get("method", "wdpd") not in NEEDS_SIMILARITY:
         out.remove("similarity")
+    if not has_agent(job):
+        out.remove("transfer")
     if job.params.get("with_direct_baseline") and job.params.get("method", "wdpd") != "direct":
         out.insert(out.index("evaluate"), "baseline")
     return tuple(out)

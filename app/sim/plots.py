@@ -79,3 +79,36 @@ def plot_episode(asm: Assembly, out_dir: str | Path, gains=None, seed: int = 0, 
     fig.savefig(f10, dpi=120)
     plt.close(fig)
     return [f9, f10]
+
+
+def schedule_plot(schedule, path: str | Path, title: str = "Gain schedule", best_constant: float | None = None) -> Path:
+    """Gain scale (of the ETCL gains) against the filtered contact force, one line per dimension group,
+    with the best constant as a dashed line when given: what a schedule does, at a glance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from app.control.schedule import GROUPS
+
+    hi = max(3.0 * schedule.threshold_n + 4.0 * schedule.width_n, 1.0)
+    force = np.linspace(0.0, hi, 300)
+    scales = schedule.scales(force)
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    for name, dims in GROUPS.items():
+        ax.plot(force, scales[:, dims[0]], label=name)
+    if best_constant is not None:
+        ax.axhline(best_constant, color="grey", linestyle="--", label=f"best constant x{best_constant:.3g}")
+    ax.axhline(schedule.bounds.scale_max, color="red", linestyle=":", linewidth=1, label=f"stable limit x{schedule.bounds.scale_max:.3g}")
+    ax.axvline(schedule.threshold_n, color="black", linewidth=0.5)
+    ax.set_xlabel("filtered contact force |F| [N]")
+    ax.set_ylabel("gain scale (x ETCL)")
+    ax.set_ylim(0, schedule.bounds.scale_max * 1.15)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -48,7 +48,7 @@ def group_a(cluster: Cluster) -> dict:
 
 def submit(client, group_a, key: str | None = None, **kw) -> dict:
     body = {"target_object_id": group_a["target"], "source_controller_ids": group_a["sources"], "method": "wdpd",
-            "episodes": 6, "seed": 0, "eval_starts": 3, "similarity_samples": 2, **kw}
+            "episodes": 6, "seed": 0, "eval_starts": 3, "similarity_samples": 2, "schedule_episodes": 0, "scan_starts": 1, **kw}
     headers = {"Idempotency-Key": key} if key else {}
     r = client.post("/api/v1/reconfigurations", json=body, headers=headers)
     assert r.status_code == 202, r.text
@@ -160,7 +160,7 @@ def test_a_failing_job_fails_with_its_message_and_the_worker_goes_on(cluster, gr
             "object_id": group_a["target"], "name": "no agent", "gains": GAINS}).raise_for_status().json()
         bad = client.post("/api/v1/reconfigurations", json={
             "target_object_id": group_a["target"], "source_controller_ids": [group_a["sources"][0], gains_only["id"]],
-            "method": "wdpd", "episodes": 2, "seed": 0, "eval_starts": 1}).raise_for_status().json()
+            "method": "wdpd", "episodes": 2, "seed": 0, "eval_starts": 1, "schedule_episodes": 0, "scan_starts": 1}).raise_for_status().json()
         failed = wait_for(client, bad["id"], logs=cluster.logs)
         assert failed["state"] == "failed" and failed["error"], failed
         assert "Traceback" not in failed["error"] and "has no trained agent" in failed["error"], failed["error"]

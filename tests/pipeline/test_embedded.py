@@ -43,6 +43,7 @@ def test_embedded_job_with_live_events(embedded):
                    if c["name"].startswith("B")]
         job = client.post("/api/v1/reconfigurations", json={
             "target_object_id": target["id"], "source_controller_ids": sources, "episodes": 4, "eval_starts": 2, "similarity_samples": 2,
+            "schedule_episodes": 16, "scan_starts": 1,
             "with_direct_baseline": True,
         }).raise_for_status().json()
         events = []
