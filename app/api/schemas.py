@@ -9,6 +9,7 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from app.control.geometry import AssemblyObject
+from app.registry.agent_layout import ACTIVATIONS, MAX_HIDDEN_LAYERS, MAX_PARAMETERS, MAX_WIDTH
 
 T = TypeVar("T")
 #: Ids are 32-bit on every backend (PostgreSQL INTEGER); larger numbers are refused as 422, not sent to the database.
@@ -82,7 +83,11 @@ class ControllerCreate(BaseModel):
     object_id: DbId
     name: ShortText = ""
     gains: GainsModel
-    metrics: dict[str, Any] = Field(default_factory=dict, description="Free-form evaluation figures.")
+    metrics: dict[str, Any] = Field(default_factory=dict, description=(
+        "Free-form evaluation figures, except `network`: the agent's layout is read from the uploaded weights "
+        f"(at most {MAX_HIDDEN_LAYERS} hidden layers of at most {MAX_WIDTH} units, {MAX_PARAMETERS:,} parameters in "
+        f"actor and critic) and stored here; a declared `network` (obs_dim, act_dim, hidden, activation: "
+        f"{', '.join(ACTIVATIONS)}) must agree with the weights, and a controller without an agent has none."))
 
     @field_validator("metrics")
     @classmethod

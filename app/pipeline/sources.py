@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 
 from safetensors.torch import load as load_safetensors
 
 from app.control.etcl import Gains
 from app.control.geometry import Assembly, parse_assembly_object
+from app.registry.agent_layout import Layout, derive, read_header, reconcile
 from app.registry.db import Database
 from app.registry.models import AssemblyObjectRow, Controller
 from app.registry.store import ArtefactStore
@@ -54,13 +56,16 @@ def load_controller(db: Database, controller_id: int) -> SourceController:
         )
 
 
-def infer_network(actor_state: dict) -> dict:
-    """The MLP layout from the actor's weight shapes (Linear layers at even indices of the Sequential)."""
-    weights = sorted((int(k.split(".")[0]), v.shape) for k, v in actor_state.items() if k.endswith(".weight"))
-    if not weights:
-        raise PipelineInputError("agent: the actor safetensors holds no Linear weights")
-    hidden = [shape[0] for _, shape in weights[:-1]]
-    return {"obs_dim": weights[0][1][1], "act_dim": weights[-1][1][0], "hidden": hidden, "activation": "relu"}
+def stored_layout(src: SourceController, actor: bytes, critic: bytes) -> Layout:
+    """The network to build for a stored agent: the layout its weights' headers describe, within the
+    bounds, agreeing with the stored record (`metrics.network`, validated when it was stored). Checked
+    before any network is built, so no record (one stored before the API checked, or edited in the
+    database) can size a network beyond the weights that are there."""
+    try:
+        derived = derive(read_header(io.BytesIO(actor)), read_header(io.BytesIO(critic)))
+        return reconcile(src.network, derived)
+    except ValueError as exc:  # a LayoutError, or a header that does not parse
+        raise PipelineInputError(f"agent of controller {src.id} ({src.name}): {exc}") from None
 
 
 def load_agent_from_store(store: ArtefactStore, src: SourceController):
@@ -70,9 +75,10 @@ def load_agent_from_store(store: ArtefactStore, src: SourceController):
 
     if not (src.actor_digest and src.critic_digest):
         raise PipelineInputError(f"source_controller_ids: controller {src.id} ({src.name}) has no trained agent")
-    actor_state = load_safetensors(store.get(src.actor_digest))
-    critic_state = load_safetensors(store.get(src.critic_digest))
-    spec = NetworkSpec.from_dict(src.network or infer_network(actor_state))
+    actor_bytes, critic_bytes = store.get(src.actor_digest), store.get(src.critic_digest)
+    layout = stored_layout(src, actor_bytes, critic_bytes)
+    actor_state, critic_state = load_safetensors(actor_bytes), load_safetensors(critic_bytes)
+    spec = NetworkSpec(obs_dim=layout.obs_dim, act_dim=layout.act_dim, hidden=layout.hidden, activation=layout.activation)
     actor, critic = Actor(spec), Critic(spec)
     try:
         actor.load_state_dict(actor_state)

@@ -22,10 +22,16 @@ def pentagon(name: str | None = None) -> dict:
     return {"name": name or unique("pentagon"), "section": {"kind": "regular_polygon", "sides": 5, "circumradius_mm": 7.14}, "depth_mm": 20.0}
 
 
-def weights(seed: int, n: int = 64) -> bytes:
-    """A small, distinct safetensors file per seed."""
+def weights(seed: int, part: str = "actor", hidden: tuple[int, ...] = (16,)) -> bytes:
+    """A small, distinct agent part per seed: an actor (obs 12 -> hidden -> 6) or a critic (18 -> hidden
+    -> 1) with the tensor names of app/learning/networks.py, the layout the API reads from the headers."""
     rng = np.random.default_rng(seed)
-    return save({"layer.weight": rng.standard_normal((n, 8)).astype(np.float32), "layer.bias": np.zeros(n, np.float32)})
+    sizes, prefix = ([12, *hidden, 6], "") if part == "actor" else ([18, *hidden, 1], "net.")
+    tensors = {}
+    for k in range(len(sizes) - 1):
+        tensors[f"{prefix}{2 * k}.weight"] = rng.standard_normal((sizes[k + 1], sizes[k])).astype(np.float32)
+        tensors[f"{prefix}{2 * k}.bias"] = np.zeros(sizes[k + 1], np.float32)
+    return save(tensors)
 
 
 def store_files(store_dir) -> list[str]:

@@ -71,7 +71,7 @@ def test_json_registration_errors_name_the_field(client, obj, body, field):
 
 
 def test_agent_upload_and_download_with_digests(client, obj, api_server):
-    actor, critic = weights(1), weights(2)
+    actor, critic = weights(1), weights(2, "critic")
     r = _upload(client, obj["id"], actor, critic)
     assert r.status_code == 201, r.text
     agent = r.json()["agent"]
@@ -90,7 +90,7 @@ def test_agent_upload_and_download_with_digests(client, obj, api_server):
 def test_pickle_and_other_bytes_are_refused(client, obj, api_server):
     before = store_files(api_server.store_dir)
     evil = pickle.dumps({"weights": [1, 2, 3]})
-    for actor, critic in ((evil, weights(3)), (weights(4), b"\x00" * 100), (weights(5)[:-10], weights(6))):
+    for actor, critic in ((evil, weights(3, "critic")), (weights(4), b"\x00" * 100), (weights(5)[:-10], weights(6, "critic"))):
         r = _upload(client, obj["id"], actor, critic)
         assert r.status_code == 422, r.text
         assert {e["field"] for e in r.json()["errors"]} <= {"actor", "critic"}
@@ -104,7 +104,7 @@ def test_invalid_critic_after_a_stored_actor_leaves_nothing(client, obj, api_ser
     """The actor is valid and reaches the store; the critic fails: the actor's file must go again."""
     rows = _count(api_server.database_url, "controllers"), _count(api_server.database_url, "artefacts")
     before = store_files(api_server.store_dir)
-    r = _upload(client, obj["id"], weights(11), b"not safetensors at all")
+    r = _upload(client, obj["id"], weights(11), weights(12, "critic")[:-10])  # its header is whole, its data cut short
     assert r.status_code == 422
     assert store_files(api_server.store_dir) == before
     assert (_count(api_server.database_url, "controllers"), _count(api_server.database_url, "artefacts")) == rows
@@ -129,7 +129,7 @@ def test_database_failure_mid_upload_leaves_no_row_and_no_file(client, obj, api_
         for stmt in create:
             conn.execute(sa.text(stmt))
     try:
-        r = _upload(client, obj["id"], weights(21), weights(22))
+        r = _upload(client, obj["id"], weights(21), weights(22, "critic"))
     finally:
         with engine.begin() as conn:
             for stmt in drop.split("; "):
@@ -138,7 +138,7 @@ def test_database_failure_mid_upload_leaves_no_row_and_no_file(client, obj, api_
     assert r.status_code == 500 and r.json()["detail"]
     assert store_files(api_server.store_dir) == before
     assert (_count(url, "controllers"), _count(url, "artefacts")) == rows
-    ok = _upload(client, obj["id"], weights(21), weights(22))  # the same upload works once the fault is gone
+    ok = _upload(client, obj["id"], weights(21), weights(22, "critic"))  # the same upload works once the fault is gone
     assert ok.status_code == 201
 
 
@@ -148,7 +148,7 @@ def test_client_disconnect_mid_upload_leaves_nothing(client, obj, api_server, ke
     before = store_files(api_server.store_dir)
     req = httpx.Request(
         "POST", f"{api_server.base_url}/api/v1/controllers", headers={"X-API-Key": keys["write"]},
-        data={"object_id": str(obj["id"]), "gains": '{"x": 1}'}, files={"actor": ("a", weights(31, n=4096)), "critic": ("c", weights(32, n=4096))},
+        data={"object_id": str(obj["id"]), "gains": '{"x": 1}'}, files={"actor": ("a", weights(31, hidden=(256, 256))), "critic": ("c", weights(32, "critic", hidden=(256, 256)))},
     )
     body = req.read()
     u = urlparse(api_server.base_url)
@@ -163,7 +163,7 @@ def test_client_disconnect_mid_upload_leaves_nothing(client, obj, api_server, ke
 
 def test_corrupted_artefact_is_not_served(client, obj, api_server):
     actor = weights(41)
-    r = _upload(client, obj["id"], actor, weights(42))
+    r = _upload(client, obj["id"], actor, weights(42, "critic"))
     digest = r.json()["agent"]["actor"]["digest"]
     path = api_server.store_dir / "objects" / digest[:2] / digest
     original = path.read_bytes()
@@ -180,7 +180,7 @@ def test_upload_idempotency(client, obj, api_server):
     data = {"object_id": str(obj["id"]), "gains": json.dumps(GAINS)}
 
     def files(seed):
-        return {"actor": ("a", weights(seed)), "critic": ("c", weights(seed + 1))}
+        return {"actor": ("a", weights(seed)), "critic": ("c", weights(seed + 1, "critic"))}
 
     first = client.post("/api/v1/controllers", data=data, files=files(51), headers={"Idempotency-Key": key})
     again = client.post("/api/v1/controllers", data=data, files=files(51), headers={"Idempotency-Key": key})

@@ -81,7 +81,7 @@ def test_deep_json_is_422_on_every_route(api_server, keys):
         _problem(r, 422, "metrics")
         r = c.post("/api/v1/controllers", data={"object_id": str(obj["id"]), "gains": json.dumps(GAINS),
                                                 "metrics": json.dumps(deep)},
-                   files={"actor": ("a", weights(1)), "critic": ("c", weights(2))})
+                   files={"actor": ("a", weights(1)), "critic": ("c", weights(2, "critic"))})
         _problem(r, 422, "metrics")
         ok = c.post("/api/v1/controllers", json={"object_id": obj["id"], "gains": GAINS, "metrics": _nested(20)})
         assert ok.status_code == 201, ok.text
@@ -138,7 +138,7 @@ def test_the_upload_limit_is_only_for_the_upload_route(api_server, keys):
     assert status == 413 and b"larger than the limit of 262144" in body
     with api_server.client(keys["write"]) as c:
         obj = c.post("/api/v1/objects", json=cuboid()).json()
-        files = {"actor": ("a", weights(7, n=12_000)), "critic": ("c", weights(8, n=12_000))}  # 2 x 422 KiB
+        files = {"actor": ("a", weights(7, hidden=(256, 256))), "critic": ("c", weights(8, "critic", hidden=(256, 256)))}  # 2 x 276 KiB
         r = c.post("/api/v1/controllers", data={"object_id": str(obj["id"]), "gains": json.dumps(GAINS)}, files=files)
         assert r.status_code == 201, r.text  # over the JSON limit, under the upload limit
 
@@ -156,11 +156,11 @@ def test_created_resources_have_a_location(api_server, keys):
 
 
 def test_downloads_are_streamed_with_etag_and_range(api_server, keys):
-    actor = weights(91, n=512)
+    actor = weights(91, hidden=(64, 64))
     with api_server.client(keys["write"]) as c:
         obj = c.post("/api/v1/objects", json=cuboid()).json()
         ctrl = c.post("/api/v1/controllers", data={"object_id": str(obj["id"]), "gains": json.dumps(GAINS)},
-                      files={"actor": ("a", actor), "critic": ("c", weights(92))}).json()
+                      files={"actor": ("a", actor), "critic": ("c", weights(92, "critic", hidden=(64, 64)))}).json()
         url = f"/api/v1/controllers/{ctrl['id']}/agent"
         whole = c.get(url)
         assert whole.status_code == 200 and whole.content == actor and whole.headers["accept-ranges"] == "bytes"

@@ -17,7 +17,6 @@ import zipfile
 from dataclasses import dataclass
 
 import numpy as np
-from safetensors.numpy import save
 
 from app.control.etcl import Gains, Reference, reconfigure
 from app.control.fpm import DIMENSIONS
@@ -26,6 +25,7 @@ from app.presets import load_group, tuned_reference
 from app.registry.db import Database
 from app.registry.models import Artefact, Controller, Job
 from app.registry.store import LocalArtefactStore
+from api.helpers import weights
 from servers import ApiServer
 
 
@@ -59,11 +59,6 @@ def step8_evaluation(rng: np.random.Generator, starts: int = 100, champion: str 
             "baselines": {"constant_etcl": _evaluation(rng, starts), "best_constant": _evaluation(rng, starts, gain_scale=1.5)}}
 
 
-def _safetensors(seed: int) -> bytes:
-    rng = np.random.default_rng(seed)
-    return save({"w": rng.standard_normal((4, 3)).astype(np.float32)})
-
-
 def _stand_in_bundle(server: ApiServer) -> tuple[str, int]:
     """A small zip put into the server's store (what the package stage stores, minus a real policy)."""
     buf = io.BytesIO()
@@ -89,7 +84,7 @@ def seed_registry(server: ApiServer, rng_seed: int = 7) -> SeededRegistry:
             data = {"object_id": str(object_ids[p.assembly.name]), "name": f"{p.assembly.name} source", "gains": json.dumps(gains)}
             files = None
             if i == 0:  # one source with an agent, to test the download and its sha256
-                files = {"actor": ("actor.safetensors", io.BytesIO(_safetensors(1))), "critic": ("critic.safetensors", io.BytesIO(_safetensors(2)))}
+                files = {"actor": ("actor.safetensors", io.BytesIO(weights(1))), "critic": ("critic.safetensors", io.BytesIO(weights(2, "critic")))}
             r = c.post("/api/v1/controllers", data=data, files=files) if files else c.post("/api/v1/controllers", json={**data, "object_id": int(data["object_id"]), "gains": gains})
             assert r.status_code == 201, r.text
             sources.append(r.json()["id"])
@@ -110,7 +105,7 @@ def seed_registry(server: ApiServer, rng_seed: int = 7) -> SeededRegistry:
     graph = rng.uniform(0, 0.4, (n_src, n_dim))
     sim = n_step / 100 + graph
     w = np.exp(sim * 5)
-    weights = w / w.sum(axis=0, keepdims=True)
+    w_matrix = w / w.sum(axis=0, keepdims=True)
     t = np.linspace(0, 4, 81)
     returns = list(np.cumsum(rng.normal(0.6, 2.0, 60)) - 80)
     baseline = list(np.cumsum(rng.normal(0.3, 2.0, 60)) - 85)
@@ -129,8 +124,8 @@ def seed_registry(server: ApiServer, rng_seed: int = 7) -> SeededRegistry:
         "similarity": {
             "sources": names, "source_controller_ids": sources, "dimensions": list(DIMENSIONS),
             "n_step_reward": n_step.round(4).tolist(), "graph_term": graph.round(4).tolist(),
-            "similarity": sim.round(4).tolist(), "weights": weights.round(4).tolist(),
-            "intervals": {"weights": interval(weights.round(4)), "similarity": interval(sim.round(4))},
+            "similarity": sim.round(4).tolist(), "weights": w_matrix.round(4).tolist(),
+            "intervals": {"weights": interval(w_matrix.round(4)), "similarity": interval(sim.round(4))},
         },
         "training": {"returns": returns, "warmup_episodes": 10, "method": "wdpd"},
         "baseline": {"returns": baseline},

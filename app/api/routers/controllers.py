@@ -26,6 +26,7 @@ from app.api.pagination import paginate
 from app.api.routers import API_PREFIX, responses
 from app.api.schemas import ControllerCreate, ControllerOut, Page
 from app.control.geometry import FieldError, field_errors_from_pydantic
+from app.registry.agent_layout import LayoutError, declared_errors, derive, read_header, reconcile
 from app.registry.models import Artefact, AssemblyObjectRow, Controller
 from app.registry.store import ArtefactCorrupted, ArtefactNotFound, ArtefactStore
 
@@ -95,6 +96,37 @@ def _check_safetensors(part: str) -> Any:
     return check
 
 
+def _network(spec: ControllerCreate, files: dict[str, UploadFile]) -> dict[str, Any] | None:
+    """The agent's layout, read from the uploaded files' safetensors headers (bounded; no tensor is read)
+    and reconciled with a declared `metrics.network`; 422 naming each field that is off. Runs before
+    anything is stored, so a refused request writes no file."""
+    declared = spec.metrics.get("network")
+    if not files:
+        if declared is None:
+            return None
+        raise field_error(422, "metrics.network", "only an agent has a network, and its layout is read from the "
+                                                  "weights: upload actor and critic (multipart) or leave it out")
+    errors = declared_errors(declared) if declared is not None else []
+    headers = {}
+    for part in AGENT_PARTS:
+        stream = files[part].file
+        stream.seek(0)
+        try:
+            headers[part] = read_header(stream)
+        except ValueError as exc:
+            errors.append(FieldError(part, str(exc)))
+        finally:
+            stream.seek(0)
+    try:
+        if len(headers) == len(AGENT_PARTS):
+            derived = derive(headers["actor"], headers["critic"])
+            if not errors:
+                return reconcile(declared, derived).as_dict()
+    except LayoutError as exc:
+        errors.extend(exc.errors)
+    raise ApiError(422, "; ".join(str(e) for e in errors), errors)
+
+
 @dataclass
 class _Staged:
     """Artefacts written by this request; removed again unless the request commits."""
@@ -158,6 +190,7 @@ async def _parse(request: Request) -> tuple[ControllerCreate, dict[str, UploadFi
 
 
 def _register(session: Session, store: ArtefactStore, idem: Idempotency, spec: ControllerCreate, files: dict[str, UploadFile]) -> JSONResponse:
+    network = _network(spec, files)
     staged = _Staged(store)
     try:
         for part in AGENT_PARTS:
@@ -176,7 +209,8 @@ def _register(session: Session, store: ArtefactStore, idem: Idempotency, spec: C
             if session.get(Artefact, digest) is None:
                 session.add(Artefact(digest=digest, size_bytes=size, media_type=SAFETENSORS))
         row = Controller(
-            object_id=spec.object_id, kind="source", name=spec.name, gains=spec.gains.model_dump(), metrics=spec.metrics,
+            object_id=spec.object_id, kind="source", name=spec.name, gains=spec.gains.model_dump(),
+            metrics=spec.metrics if network is None else {**spec.metrics, "network": network},
             actor_digest=staged.digests.get("actor", (None,))[0], critic_digest=staged.digests.get("critic", (None,))[0],
             source_controller_ids=[],
         )
@@ -199,8 +233,9 @@ async def create_controller(request: Request, session: SessionDep, store: StoreD
     """Register a source controller for a stored object.
 
     JSON (gains only) or multipart/form-data with `gains` as JSON text and the agent's `actor` and
-    `critic` as safetensors files. Anything that is not safetensors is refused; a request that
-    fails stores neither a row nor a file.
+    `critic` as safetensors files. Anything that is not safetensors is refused; the agent's network
+    (`metrics.network`) is read from the files' headers and must be within the bounds of docs/api.md
+    and agree with a declared one; a request that fails stores neither a row nor a file.
     """
     spec, files = await _parse(request)
     try:
