@@ -60,6 +60,24 @@ class Settings(BaseSettings):
     scratch_ttl_s: float = Field(
         86400.0, ge=60, description="Scratch folders of finished jobs and stale temporary store files live this long."
     )
+    cad_workers: int = Field(
+        2, ge=1, le=32, description="CAD import worker processes (STEP, DXF, meshes are parsed in them, never in the API)."
+    )
+    cad_time_limit_s: float = Field(
+        4.0, gt=0, le=600, description="Wall-clock limit of one CAD import; the worker is killed after it (422)."
+    )
+    cad_cpu_limit_s: float = Field(4.0, gt=0, le=600, description="CPU-time limit of one CAD import (RLIMIT_CPU; 422).")
+    cad_memory_limit_mb: int = Field(
+        1024, ge=700, le=65536,
+        description="Address-space limit of a CAD import worker in MiB (RLIMIT_AS; its libraries take about 500 of it).",
+    )
+    cad_queue_wait_s: float = Field(
+        2.0, ge=0, le=60, description="How long a CAD import waits for a free worker before 503 with Retry-After."
+    )
+    cad_queue_max: int = Field(8, ge=0, le=1000, description="CAD imports that may wait for a worker; more get 503 at once.")
+    search_processes: int = Field(
+        0, ge=0, le=64, description="Processes a worker runs the gain-schedule search's episodes on (0: the cores, "
+        "at most 4); each job starts its own pool.")
     db_connect_timeout_s: int = Field(10, ge=1, description="PostgreSQL connect timeout.")
     db_statement_timeout_s: float = Field(60.0, ge=0, description="PostgreSQL statement_timeout (0: none).")
     db_idle_in_transaction_timeout_s: float = Field(

@@ -30,10 +30,65 @@ WALL_ANGLE_TOL_DEG = 0.5
 SECTION_TOL = 5e-3
 SLICES = 7
 NAMED_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+#: Faces and vertices a mesh may have, read from its header (or counted) before it is loaded.
+MAX_FACES = 200_000
+MAX_VERTICES = 200_000
+#: Bytes of one value of each PLY property type (binary); an ASCII value takes at least 2 ("0 ").
+PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+             "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
 
 
 def _where(p: np.ndarray) -> str:
     return f"near ({p[0]:.3g}, {p[1]:.3g}, {p[2]:.3g}) mm"
+
+
+def _ply_counts(data: bytes, filename: str) -> dict[str, int]:
+    """{element: count} of a PLY header, each count checked against the bytes that follow it."""
+    end = data.find(b"end_header")
+    if end < 0:
+        return {}  # not a PLY header: trimesh refuses it
+    header = data[:end].decode("ascii", "replace").split("\n")
+    body = len(data) - end - len(b"end_header")
+    binary = any(line.split()[1:2] in (["binary_little_endian"], ["binary_big_endian"]) for line in header if line.startswith("format"))
+    counts: dict[str, int] = {}
+    least: dict[str, int] = {}
+    element = None
+    for line in header:
+        words = line.split()
+        if words[:1] == ["element"] and len(words) >= 3:
+            try:
+                element, counts[words[1]] = words[1], int(words[2])
+            except ValueError:
+                raise CadError("file", f"{filename}: the PLY header's element count {words[2]!r} is not a number") from None
+            least[element] = 0
+        elif words[:1] == ["property"] and element is not None and len(words) >= 3:
+            kind = words[2] if words[1] == "list" else words[1]  # a list: at least its count
+            least[element] += PLY_SIZES.get(kind, 1) if binary else 2
+    need = sum(n * least[e] for e, n in counts.items())
+    if any(n < 0 for n in counts.values()) or need > body:
+        raise CadError("file", f"{filename}: the PLY header announces {counts}, which needs at least {need} bytes; "
+                               f"the file holds {body}")
+    return counts
+
+
+def check_counts(data: bytes, filename: str, fmt: str) -> None:
+    """Refuse a mesh with more than `MAX_FACES` faces or `MAX_VERTICES` vertices before loading it,
+    from its header (binary STL; PLY, whose counts the file's size must be able to hold) or by
+    counting its records (ASCII STL, OBJ)."""
+    faces = vertices = 0
+    if fmt == "stl":
+        if data[:5].lower() == b"solid" and b"facet" in data[:4096]:
+            faces = data.count(b"facet normal")
+        elif len(data) >= 84 and 84 + 50 * int.from_bytes(data[80:84], "little") == len(data):
+            faces = int.from_bytes(data[80:84], "little")  # (trimesh reads a count the size does not match as ASCII)
+    elif fmt == "obj":
+        faces, vertices = data.count(b"\nf "), data.count(b"\nv ")
+    elif fmt == "ply":
+        counts = _ply_counts(data, filename)
+        faces, vertices = counts.get("face", 0), counts.get("vertex", 0)
+    if faces > MAX_FACES or vertices > MAX_VERTICES:
+        raise CadError("file", f"{filename}: {faces} faces and {vertices} vertices, more than the {MAX_FACES} faces and "
+                               f"{MAX_VERTICES} vertices a mesh may have")
 
 
 def load_mesh(data: bytes, filename: str, fmt: str, scale: float | None):
@@ -51,6 +106,8 @@ def load_mesh(data: bytes, filename: str, fmt: str, scale: float | None):
             import cascadio  # noqa: F401  (trimesh's STEP loader)
         except ImportError:
             raise CadError("file", f"{filename}: STEP needs the optional package cascadio (pip install 'refit-assembly[step]')") from None
+    else:
+        check_counts(data, filename, fmt)
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=fmt, force="mesh", process=True)
     except Exception as exc:  # trimesh raises many types for unreadable bytes; all mean the same here
@@ -59,6 +116,8 @@ def load_mesh(data: bytes, filename: str, fmt: str, scale: float | None):
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise CadError("file", f"{filename} holds no triangle mesh (no faces read as {fmt.upper()})")
     mesh = loaded
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise CadError("file", f"{filename}: {int((~np.isfinite(mesh.vertices)).any(axis=1).sum())} vertices have a coordinate that is not a finite number")
     if fmt == "step":
         mesh.apply_scale(trimesh.units.unit_conversion(mesh.units or "meters", "millimeters"))
     else:

@@ -69,16 +69,24 @@ def geometry_import(
     as_json: Annotated[bool, typer.Option("--json", help="Print the object and the import report as one JSON object.")] = False,
 ) -> None:
     """Read a CAD file into an assembly object: columnar checks, insertion axis, the section named."""
-    from app.cad import ImportOptions, import_cad
+    from app.cad import ImportOptions
+    from app.cad.isolation import CadLimits, CadPool, CadPoolBusy
+    from app.settings import get_settings
 
     try:
         data = part.read_bytes()
     except OSError as exc:
         fail(f"file: cannot read {part} ({exc.strerror})")
+    # parsed in a worker process under the REFIT_CAD_* limits: a reader's crash or hang is an error here
+    pool = CadPool(CadLimits.from_settings(get_settings()))
     try:
-        result = import_cad(data, part.name, ImportOptions(name=name, units=units, axis=axis, depth_mm=depth_mm, clearance_mm=clearance_mm))
+        result = pool.run(data, part.name, ImportOptions(name=name, units=units, axis=axis, depth_mm=depth_mm, clearance_mm=clearance_mm))
     except GeometryError as exc:
         fail("\n".join(str(e) for e in exc.errors))
+    except CadPoolBusy as exc:
+        fail(f"file: {exc.detail}")
+    finally:
+        pool.close()
     text = json.dumps(result.object, indent=2)
     if out:
         out.write_text(text + "\n")

@@ -213,7 +213,8 @@ def test_dxf_units_from_the_drawing_or_the_option():
     r, _ = imported(dxf_bytes(lambda m: m.add_circle((0, 0), 0.5), units=1), "inch.dxf", depth_mm=20, units="cm")
     assert r.object["section"]["radius_mm"] == pytest.approx(5.0)
     field, reason = refusal(dxf_bytes(lambda m: m.add_circle((0, 0), 5), units=6), "metres.dxf", depth_mm=20)
-    assert field == "section.radius_mm" and "$INSUNITS" in reason and "in m" in reason
+    # a 10 m disc: refused by its extent before anything is built, naming the units it was read in
+    assert field == "file" and "CIRCLE #" in reason and "$INSUNITS" in reason and "in m" in reason
 
 
 def test_dxf_refusals():

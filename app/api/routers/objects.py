@@ -88,8 +88,12 @@ def _create_body(json_ref: str) -> dict[str, Any]:
 
 
 async def _cad_import(request: Request) -> tuple[dict[str, Any], dict[str, Any], str]:
-    """(geometry, import report, sha256 of the file) of a multipart CAD upload; 422 naming the field."""
-    from app.cad import ImportOptions, import_cad
+    """(geometry, import report, sha256 of the file) of a multipart CAD upload; 422 naming the field.
+
+    The file is parsed in a CAD worker process (app/cad/isolation.py), never in this one; a crash or
+    an overrun there is a 422 naming the limit, all workers busy a 503 with Retry-After."""
+    from app.cad import ImportOptions
+    from app.cad.isolation import CadLimits, CadPoolBusy, cad_pool
 
     try:
         form = await request.form(max_files=1, max_fields=len(CAD_FIELDS))
@@ -130,7 +134,11 @@ async def _cad_import(request: Request) -> tuple[dict[str, Any], dict[str, Any],
         data = await upload.read()
     finally:
         await upload.close()
-    result = await run_in_threadpool(import_cad, data, upload.filename or "", ImportOptions(**opts))
+    pool = cad_pool(CadLimits.from_settings(request.app.state.settings))
+    try:  # the thread only waits on the worker's socket: the event loop stays free
+        result = await run_in_threadpool(pool.run, data, upload.filename or "", ImportOptions(**opts))
+    except CadPoolBusy as exc:
+        raise ApiError(503, exc.detail, headers={"Retry-After": str(math.ceil(exc.retry_after_s))}) from None
     return result.object, result.report, hashlib.sha256(data).hexdigest()
 
 
