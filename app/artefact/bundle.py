@@ -12,6 +12,9 @@ One zip file:
 - `policy.safetensors`: the actor's weights (for retraining), or the schedule's parameters.
 - `ros2_controllers.yaml`: the gains as a ros2_control admittance-style parameter file with bounds.
 - `README.md`: what the controller is for and how to run it.
+- `refit_runtime/`: the runtime (this package's app/artefact/runtime.py, app/control/controller.py and
+  app/control/schedule.py, numpy and onnxruntime only), importable from the zip itself: the bundle runs
+  without the service and without this package installed.
 - `manifest.sha256`: the sha256 of manifest.json's bytes (the manifest covers the rest).
 
 Members carry a fixed timestamp and sorted order, so the same agent gives the same bytes.
@@ -96,6 +99,33 @@ def export_onnx(graph: PolicyGraph) -> bytes:
     return program.model_proto.SerializeToString()
 
 
+RUNTIME_PACKAGE = "refit_runtime"
+#: the runtime's modules: where each lives in this package (its imports of each other become relative)
+_RUNTIME_MODULES = {"controller.py": "control/controller.py", "schedule.py": "control/schedule.py",
+                    "runtime.py": "artefact/runtime.py"}
+_RUNTIME_INIT = '''"""The Refit controller runtime, shipped inside the bundle (numpy and onnxruntime only).
+
+    import sys; sys.path.insert(0, "controller.zip")   # this bundle: Python imports from the zip
+    from refit_runtime import Controller
+'''
+_RUNTIME_INIT += '"""\n\nfrom .runtime import BundleError, Controller, load_bytes, read_verified  # noqa: F401\n'
+
+
+def runtime_files() -> dict[str, bytes]:
+    """The bundle's `refit_runtime/` package: the runtime's sources with their imports made relative."""
+    app_dir = Path(__file__).resolve().parents[1]
+    files = {f"{RUNTIME_PACKAGE}/__init__.py": _RUNTIME_INIT.encode()}
+    for name, source in _RUNTIME_MODULES.items():
+        text = (app_dir / source).read_text()
+        for other, other_source in _RUNTIME_MODULES.items():
+            module = "app." + other_source.removesuffix(".py").replace("/", ".")
+            text = text.replace(f"from {module} import", f"from .{other.removesuffix('.py')} import")
+        if "from app." in text or "import app." in text:
+            raise RuntimeError(f"{source}: imports more of the package than the bundle carries")
+        files[f"{RUNTIME_PACKAGE}/{name}"] = text.encode()
+    return files
+
+
 def _versions() -> dict[str, str]:
     out = {}
     for dist in ("refit-assembly", "torch", "onnx", "onnxruntime", "numpy", "mujoco"):
@@ -148,10 +178,19 @@ def _readme(manifest: dict) -> str:
         f"What ships: {manifest['policy']['summary']}.",
         "",
         "## Run it",
+        "The runtime ships inside this zip (`refit_runtime/`); it needs numpy and onnxruntime only",
+        "(`pip install numpy onnxruntime`). With the zip saved as `controller.zip` (the dashboard's download is",
+        "named `controller-<id>-bundle.zip`: use that name in both places):",
         "```python",
-        "from app.artefact.runtime import Controller   # needs numpy and onnxruntime only",
+        "import sys",
+        "sys.path.insert(0, 'controller.zip')           # Python imports the runtime from the zip itself",
+        "from refit_runtime import Controller",
         "ctrl = Controller.load('controller.zip')      # refuses a changed or unknown bundle",
-        "dr = ctrl.step(pose, wrench)                  # every control period",
+        "ctrl.reset()                                  # before each insertion",
+        "pose = [0.0, 0.0, 0.0005, 0.0, 0.0, 0.0]      # TCP in the hole frame (m, rad)",
+        "wrench = [0.0, 0.0, -0.5, 0.0, 0.0, 0.0]      # wrist reading (N, N m)",
+        "dr = ctrl.step(pose, wrench)                  # every control period: the TCP increment",
+        "print(dr)",
         "```",
         f"- control period {manifest['controller']['control_period_s'] * 1e3:.0f} ms; feed "
         f"{manifest['controller']['feed_speed_m_per_s'] * 1e3:.1f} mm/s along -Z of the hole frame",
@@ -283,6 +322,7 @@ def build_bundle(
         POLICY_ONNX: export_onnx(graph),
         "policy.safetensors": (Path(agent_dir) / ACTOR_FILE).read_bytes() if learned else safetensors_bytes(actor),
         "ros2_controllers.yaml": ros2_yaml(gains, controller, kind["summary"]).encode(),
+        **runtime_files(),
     }
     manifest = {
         "format": FORMAT,

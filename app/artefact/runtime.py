@@ -183,7 +183,29 @@ class Controller:
             raise BundleError(f"{path}: {POLICY_ONNX} does not load ({exc})") from None
         cfg = ControllerConfig.from_dict(manifest["controller"])
         gains = [manifest["gains"][k] for k in ("x", "y", "z", "alpha", "beta", "gamma")]
-        return cls(manifest=manifest, session=session, mhcc=MHCCController(gains, cfg))
+        ctrl = cls(manifest=manifest, session=session, mhcc=MHCCController(gains, cfg))
+        if (manifest.get("policy") or {}).get("kind") == "schedule":
+            ctrl._check_schedule(path)
+        return ctrl
+
+    def _check_schedule(self, path: Any) -> None:
+        """A schedule bundle: its parameters inside their stable bounds, and the ONNX graph computing that
+        schedule (probed across the force threshold), so that neither can be changed without the other."""
+        from app.control.schedule import GainSchedule, ScheduleError
+
+        try:
+            schedule = GainSchedule.from_dict(self.manifest["policy"]["schedule"])
+        except (ScheduleError, KeyError, TypeError) as exc:
+            raise BundleError(f"{path}: manifest policy.schedule: {exc}") from None
+        divisors = np.asarray(self.manifest["observation"]["divide_by"], float)
+        force = np.linspace(0.0, 4.0 * (schedule.threshold_n + schedule.width_n), 64)
+        obs = np.zeros((64, 12))
+        obs[:, 6] = force / schedule.force_unit_n
+        got = self.policy((obs * divisors).astype(np.float32))
+        want = np.stack([schedule.action(o) for o in obs])
+        if not np.allclose(got, want, atol=1e-5):
+            raise BundleError(f"{path}: policy.onnx does not compute the manifest's schedule "
+                              f"(largest difference {np.max(np.abs(got - want)):.3g})")
 
     @property
     def config(self) -> ControllerConfig:

@@ -19,6 +19,8 @@ import numpy as np
 from app.control.schedule import GainSchedule
 
 _ENV: Any = None  # the pool worker's env (one per process, reused across episodes)
+#: fewer episodes than this run in this process: a pool's start (seconds of imports) would cost more
+POOL_MIN_EPISODES = 16
 
 
 def _make_env(assembly: dict, gains: dict | None, config: dict | None):
@@ -69,7 +71,7 @@ class ScheduleEpisodes:
 
     def __call__(self, schedules: Sequence[GainSchedule | float | None], seeds: Sequence[int]) -> list[list[dict]]:
         jobs = [(s, int(seed)) for s in schedules for seed in seeds]
-        if self.processes > 1 and len(jobs) > 1:
+        if self.processes > 1 and len(jobs) >= POOL_MIN_EPISODES:
             if self._pool is None:
                 import multiprocessing
 

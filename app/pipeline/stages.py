@@ -265,7 +265,7 @@ def search_processes(ctx: PipelineContext) -> int:
     """Processes the schedule search's episodes run on (REFIT_SEARCH_PROCESSES; default: the cores, at most 4)."""
     import os
 
-    n = getattr(ctx.settings, "search_processes", 0) or min(4, os.cpu_count() or 1)
+    n = ctx.settings.search_processes or min(4, os.cpu_count() or 1)
     return max(1, int(n))
 
 
@@ -298,7 +298,7 @@ def run_schedule(ctx: PipelineContext, job: JobView) -> None:
         res = search_schedule(run, cfg, scan_cfg, checkpoint_dir=checkpoint, on_generation=on_generation, scan=scan)
     out = res.to_dict()
     out["config"] = cfg.to_dict()
-    out["searched"] = episodes > 0
+    out["searched"] = cfg.generations > 0  # a budget below one generation (48 episodes) searches nothing
     set_result(ctx, job.id, "schedule", out)
 
 

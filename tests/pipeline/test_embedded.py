@@ -43,7 +43,7 @@ def test_embedded_job_with_live_events(embedded):
                    if c["name"].startswith("B")]
         job = client.post("/api/v1/reconfigurations", json={
             "target_object_id": target["id"], "source_controller_ids": sources, "episodes": 4, "eval_starts": 2, "similarity_samples": 2,
-            "schedule_episodes": 16, "scan_starts": 1,
+            "schedule_episodes": 48, "scan_starts": 1,
             "with_direct_baseline": True,
         }).raise_for_status().json()
         events = []
@@ -66,18 +66,45 @@ def test_embedded_job_with_live_events(embedded):
         assert set(sim["intervals"]) >= {"similarity", "weights"} and len(sim["intervals"]["weights"]) == len(sources)
         # step 8: the constant controllers on the same starts, and the champion is what ships
         ev = done["result"]["evaluation"]
-        assert set(ev["baselines"]) == {"constant_etcl", "best_constant"} and ev["baselines"]["constant_etcl"]["gain_scale"] == 1.0
+        # step 14: the searched schedule beside them (one generation of 8 candidates x 6 starts here)
+        assert set(ev["baselines"]) == {"constant_etcl", "best_constant", "schedule"} and ev["baselines"]["constant_etcl"]["gain_scale"] == 1.0
+        assert len(done["result"]["schedule"]["generations"]) == 1 and "schedule" in done["result"]["timings"]
         for e in (ev, *ev["baselines"].values()):
             assert e["starts"] == 2 and {"mean_return", "success_rate", "mean_force_n", "end_force_rms_n"} <= set(e)
         returns = {"policy": ev["mean_return"], **{k: v["mean_return"] for k, v in ev["baselines"].items()}}
         assert returns[ev["champion"]] == max(returns.values())
         blob = client.get(f"/api/v1/controllers/{done['result']['controller_id']}/artefact").raise_for_status().content
         manifest = json.loads(zipfile.ZipFile(io.BytesIO(blob)).read("manifest.json"))
-        assert manifest["policy"]["kind"] == ("learned" if ev["champion"] == "policy" else "constant")
+        kinds = {"policy": "learned", "schedule": "schedule", "best_constant": "constant", "constant_etcl": "constant"}
+        assert manifest["policy"]["kind"] == kinds[ev["champion"]]
         assert manifest["lineage"]["champion"] == ev["champion"]
         if ev["champion"] != "policy":
             assert manifest["gains"] == ev["baselines"]["best_constant"]["gains"] if ev["champion"] == "best_constant" \
                 else manifest["gains"] == done["result"]["etcl"]["gains"]
+
+
+def test_schedule_search_alone_ships_without_an_agent(embedded):
+    """method = schedule: no similarity, no transfer; the bundle is the schedule or a constant, and runs."""
+    from app.artefact.runtime import load_bytes
+
+    with embedded.client(embedded.admin_key) as client:
+        target = client.post("/api/v1/objects", json=preset("A", 1).assembly.to_dict()).raise_for_status().json()
+        src = client.get("/api/v1/controllers", params={"kind": "source", "limit": 1}).json()["items"][0]
+        job = client.post("/api/v1/reconfigurations", json={
+            "target_object_id": target["id"], "source_controller_ids": [src["id"]], "method": "schedule",
+            "schedule_episodes": 48, "scan_starts": 1, "eval_starts": 2}).raise_for_status().json()
+        done = wait_for(client, job["id"], logs=embedded.diagnostics)
+        assert done["state"] == "succeeded", done
+        assert "training" not in done["result"] and "similarity" not in done["result"]
+        assert set(done["result"]["timings"]) >= {"etcl", "schedule", "evaluate", "package"}
+        ev = done["result"]["evaluation"]
+        assert "mean_return" not in ev and ev["champion"] in ev["baselines"]  # no policy was trained
+        controller = client.get(f"/api/v1/controllers/{done['result']['controller_id']}").raise_for_status().json()
+        assert controller["agent"] is None and controller["metrics"]["shipped"] == ev["champion"]
+        blob = client.get(f"/api/v1/controllers/{controller['id']}/artefact").raise_for_status().content
+        runtime = load_bytes(blob)
+        assert runtime.manifest["policy"]["kind"] in ("schedule", "constant")
+        assert runtime.policy([0.0] * 12).shape == (6,)
 
 
 def test_train_a_source_controller_as_a_job(embedded):
