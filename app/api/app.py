@@ -58,7 +58,7 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
     app.state.dispatcher = dispatcher or NoopDispatcher()
     app.state.metrics = Metrics(db)
 
-    def authenticate_key(key: str):  # noqa: ANN202 - a Principal or None
+    def authenticate_key(key: str):  # noqa: ANN202 - a Principal, or KeyRefused
         with db.session() as s:
             return authenticate(s, key)
 

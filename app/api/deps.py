@@ -17,7 +17,7 @@ from app.api.idempotency import Idempotency
 from app.api.limits import STATE_KEY
 from app.api.pagination import CURSOR_PATTERN, DEFAULT_LIMIT, MAX_LIMIT
 from app.api.schemas import MAX_ID
-from app.registry.keys import find_key, scope_allows
+from app.registry.keys import MISSING_KEY, KeyRefused, find_key, scope_allows
 from app.registry.store import ArtefactStore
 from app.settings import Settings
 
@@ -55,10 +55,10 @@ class Principal:
     scope: str
 
 
-def authenticate(session: Session, key: str) -> Principal | None:
-    """The active key with this value as a `Principal`, or None."""
+def authenticate(session: Session, key: str) -> Principal:
+    """The active key with this value as a `Principal`; `KeyRefused` (unknown, revoked, expired) otherwise."""
     row = find_key(session, key)
-    return None if row is None else Principal(key_id=row.id, scope=row.scope)
+    return Principal(key_id=row.id, scope=row.scope)
 
 
 def require(scope: str) -> Callable[..., Principal]:
@@ -73,10 +73,11 @@ def require(scope: str) -> Callable[..., Principal]:
         principal = request.scope.get("state", {}).get(STATE_KEY)
         if principal is None:
             if not key:
-                raise ApiError(401, "missing API key: send it in the X-API-Key header")
-            principal = await run_in_threadpool(request.app.state.authenticate, key)
-            if principal is None:
-                raise ApiError(401, "unknown or revoked API key")
+                raise ApiError(401, MISSING_KEY)
+            try:
+                principal = await run_in_threadpool(request.app.state.authenticate, key)
+            except KeyRefused as exc:
+                raise ApiError(401, str(exc)) from None
         if not scope_allows(principal.scope, scope):
             raise ApiError(403, f"this key has scope {principal.scope!r}; this operation needs {scope!r}")
         return principal

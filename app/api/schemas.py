@@ -6,7 +6,7 @@ import datetime as dt
 import math
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator
 
 from app.control.geometry import AssemblyObject
 from app.registry.agent_layout import ACTIVATIONS, MAX_HIDDEN_LAYERS, MAX_PARAMETERS, MAX_WIDTH
@@ -203,14 +203,26 @@ class KeyCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     scope: Literal["read", "write", "admin"]
     label: ShortText = ""
+    expires_at: AwareDatetime | None = Field(
+        None, description="After this instant (ISO 8601 with a time zone, in the future) the key answers 401; "
+        "null: never."
+    )
+
+    @field_validator("expires_at")
+    @classmethod
+    def _in_the_future(cls, v: dt.datetime | None) -> dt.datetime | None:
+        if v is not None and v <= dt.datetime.now(dt.timezone.utc):
+            raise ValueError("must be in the future")
+        return v
 
 
 class KeyOut(BaseModel):
     id: int
-    prefix: str
+    prefix: str = Field(description="Random, not secret: tells keys apart (a generated key starts with it).")
     scope: Literal["read", "write", "admin"]
     label: str
     created_at: dt.datetime
+    expires_at: dt.datetime | None = Field(description="When the key stops working; null: never.")
     revoked: bool
 
 

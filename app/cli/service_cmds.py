@@ -124,8 +124,13 @@ def _exit_on_sigterm(signum: int, _frame: object) -> None:
 def keys_create(
     scope: Annotated[str, typer.Option(help="read, write or admin.")],
     label: Annotated[str, typer.Option(help="A note to tell keys apart.")] = "",
+    expires_in_days: Annotated[
+        float | None, typer.Option(max=36_500.0, help="The key stops working (401) this many days from now; default: never.")
+    ] = None,
 ) -> None:
     """Create an API key and print it (it is shown only this once)."""
+    import datetime as dt
+
     from app.registry.db import Database
     from app.registry.keys import create_key
     from app.registry.migrate import upgrade
@@ -134,13 +139,17 @@ def keys_create(
 
     if scope not in SCOPES:
         fail(f"--scope: must be one of {', '.join(SCOPES)}, got {scope!r}")
+    if expires_in_days is not None and not expires_in_days > 0:
+        fail("--expires-in-days: must be more than 0 (leave it out for a key that never expires)")
     settings = get_settings()
     upgrade(settings.sqlalchemy_url)
-    note(f"creating a {scope} key in {where(settings)}")
+    expires_at = None if expires_in_days is None else dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=expires_in_days)
+    until = "" if expires_at is None else f", valid until {expires_at.isoformat(timespec='seconds')}"
+    note(f"creating a {scope} key in {where(settings)}{until}")
     db = Database(settings.sqlalchemy_url)
     try:
         with db.session() as s:
-            _, plain = create_key(s, scope, label)
+            _, plain = create_key(s, scope, label, expires_at=expires_at)
             s.commit()
     finally:
         db.dispose()

@@ -45,15 +45,23 @@ class Base(DeclarativeBase):
 
 
 class ApiKey(Base):
-    """An API key; only the sha256 of the key is stored (keys are 256-bit random, so no slow hash)."""
+    """An API key; only a salted HMAC of the key is stored (how keys are made and found: app/registry/keys.py)."""
 
     __tablename__ = "api_keys"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    key_hash: Mapped[str] = mapped_column(String(64), unique=True)
-    prefix: Mapped[str] = mapped_column(String(12), doc="First characters of the key, to tell keys apart.")
+    key_hash: Mapped[str] = mapped_column(String(64), unique=True, doc="HMAC-SHA256(salt, key), hex; sha256 for `scheme` sha256.")
+    salt: Mapped[str | None] = mapped_column(String(32), nullable=True, doc="128 random bits, hex; none for the legacy scheme.")
+    scheme: Mapped[str] = mapped_column(
+        String(16), server_default="sha256", doc="hmac-sha256; sha256 (the default) for a key stored before migration 0004."
+    )
+    lookup_id: Mapped[str | None] = mapped_column(
+        String(16), nullable=True, unique=True, index=True, doc="The random id a generated key carries; none for chosen and legacy keys."
+    )
+    prefix: Mapped[str] = mapped_column(String(12), doc="Random, not secret: tells keys apart (rk_<lookup_id> for a generated key).")
     scope: Mapped[str] = mapped_column(String(16))
     label: Mapped[str] = mapped_column(String(200), default="")
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[dt.datetime | None] = mapped_column(nullable=True, doc="After this the key answers 401; none: never.")
     revoked: Mapped[bool] = mapped_column(Boolean, default=False)
 
 

@@ -54,16 +54,20 @@ def test_models_and_migrations_do_not_drift(empty_db_url):
     assert diff == [], f"models differ from the migrations; write a migration for: {diff}"
 
 
-def test_replicas_can_start_together(postgres_server, tmp_path):
-    """Four processes run the API's prestart at once on one PostgreSQL database: the advisory lock lets
-    one migrate while the others wait, and the bootstrap key is created once."""
+def test_replicas_can_start_together(empty_db_url, tmp_path):
+    """Four processes run the API's prestart at once on one database: on PostgreSQL the advisory lock
+    lets one migrate while the others wait (SQLite has no such lock, so there they start on a migrated
+    file); the bootstrap key is created once on both backends, by a lock, not a unique hash (each key's
+    salt is random, app/registry/keys.py)."""
     import os
     import subprocess
     import sys
 
     from sqlalchemy import text
 
-    url = postgres_server.create_database("refit_replicas")
+    url = empty_db_url
+    if url.startswith("sqlite"):
+        command.upgrade(alembic_config(url), "head")
     env = {**os.environ, "REFIT_DATABASE_URL": url, "REFIT_STORE_DIR": str(tmp_path / "store"),
            "REFIT_BOOTSTRAP_API_KEY": "replica-bootstrap-key-0123456789"}
     code = "from app.registry.migrate import prestart; from app.settings import Settings; prestart(Settings())"

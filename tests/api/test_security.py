@@ -25,8 +25,10 @@ def test_a_revoked_bootstrap_key_stays_revoked_after_a_restart(db_url, tmp_path)
     api = start_api(db_url, tmp_path)
     try:
         with api.client(BOOTSTRAP_KEY) as boot:
-            successor = boot.post("/api/v1/keys", json={"scope": "admin", "label": "successor"}).json()
             mine = next(k for k in boot.get("/api/v1/keys").json()["items"] if k["label"] == "bootstrap")
+            alone = boot.delete(f"/api/v1/keys/{mine['id']}")  # the last admin key: refused
+            assert alone.status_code == 409 and "last active admin key" in alone.json()["detail"], alone.text
+            successor = boot.post("/api/v1/keys", json={"scope": "admin", "label": "successor"}).json()
             assert boot.delete(f"/api/v1/keys/{mine['id']}").status_code == 204
             assert boot.get("/api/v1/objects").status_code == 401
     finally:
@@ -38,6 +40,7 @@ def test_a_revoked_bootstrap_key_stays_revoked_after_a_restart(db_url, tmp_path)
         with api.client(successor["key"]) as admin:
             keys = admin.get("/api/v1/keys").json()["items"]
             assert [k["revoked"] for k in keys if k["label"] == "bootstrap"] == [True]
+            assert admin.delete(f"/api/v1/keys/{successor['id']}").status_code == 409  # now the last one
     finally:
         api.stop()
 

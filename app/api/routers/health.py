@@ -11,6 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.routers import API_PREFIX
 from app.api.schemas import Health
+from app.registry.keys import KeyRefused
 
 router = APIRouter(prefix=API_PREFIX, tags=["service"])
 log = logging.getLogger("refit.api")
@@ -37,9 +38,17 @@ def health(request: Request) -> JSONResponse:
             details[part] = f"{type(exc).__name__}: {exc}"
     ok = not details
     out["status"] = "ok" if ok else "unavailable"
-    if details and key and out["database"] == "ok" and state.authenticate(key) is not None:
+    if details and key and out["database"] == "ok" and _admits(state, key):
         out["details"] = details
     return JSONResponse(out, status_code=200 if ok else 503)
+
+
+def _admits(state, key: str) -> bool:  # noqa: ANN001 - the app's state
+    try:
+        state.authenticate(key)
+    except KeyRefused:
+        return False
+    return True
 
 
 @router.get(

@@ -1,7 +1,8 @@
 """Job control that the pipeline (step 5) and the bundle (step 6) add to the registry:
 
 - `GET  /api/v1/reconfigurations/{id}/events`: server-sent events, one `job` event (the job as JSON,
-  the same shape as `GET /reconfigurations/{id}`) whenever it changes, ending when it is finished;
+  the same shape as `GET /reconfigurations/{id}`) whenever it changes, ending when it is finished
+  (or with an `end` event when the key is revoked or expires, or `max_seconds` is reached);
 - `POST /api/v1/reconfigurations/{id}/cancel`: ask the job to stop at its next episode;
 - `POST /api/v1/controllers/{id}/train`: train a source controller's agent as a job;
 - `GET  /api/v1/controllers/{id}/artefact`: a reconfigured controller's deployable bundle;
@@ -29,11 +30,14 @@ from app.api.routers.controllers import _DOWNLOAD, artefact_response
 from app.api.routers.reconfigurations import dispatch_new_job, job_out
 from app.api.schemas import JobOut
 from app.pipeline.jobs import TERMINAL_STATES, request_cancel
+from app.registry.keys import check_key_id
 from app.registry.models import Controller, Job
 
 router = APIRouter(prefix=API_PREFIX, tags=["jobs"])
-#: how often the event stream looks at the job row
+#: how often the event stream looks at the job row (and at its key)
 POLL_S = 0.5
+#: the longest an event stream stays open; a client that follows a longer job reconnects
+MAX_STREAM_S = 3600
 
 
 class TrainRequest(BaseModel):
@@ -71,23 +75,37 @@ def _snapshot(request: Request, job_id: int) -> dict:
         return job_out(_job(s, job_id)).model_dump(mode="json")
 
 
+def _poll(request: Request, job_id: int, key_id: int) -> tuple[dict, str | None]:
+    """The job as JSON, and why the stream's key no longer admits it (None while it does): one session."""
+    with request.app.state.db.session() as s:
+        return job_out(_job(s, job_id)).model_dump(mode="json"), check_key_id(s, key_id)
+
+
 async def _first_snapshot(job_id: PathId, request: Request) -> dict:
     return await run_in_threadpool(_snapshot, request, job_id)  # the 404 comes before the stream starts
+
+
+def _end(reason: str) -> ServerSentEvent:
+    return ServerSentEvent(event="end", raw_data=json.dumps({"reason": reason}))
 
 
 @router.get("/reconfigurations/{job_id}/events", responses=responses(404), response_class=EventSourceResponse)
 async def job_events(
     job_id: PathId,
     request: Request,
-    _: ReadKey,
+    principal: ReadKey,
     first: Annotated[dict, Depends(_first_snapshot)],
-    max_seconds: Annotated[float, Query(gt=0, le=86_400, description="Close the stream after this long.")] = 3600.0,
+    max_seconds: Annotated[float, Query(
+        gt=0, le=MAX_STREAM_S, description=f"Close the stream after this long (at most {MAX_STREAM_S} s: reconnect to go on)."
+    )] = 600.0,
 ) -> AsyncIterator[ServerSentEvent]:
     """Server-sent events: a `job` event with the whole job whenever it changes, until it is finished.
 
     No database session is held while the stream is open: each look at the job (every 0.5 s) takes a
-    connection for one query and gives it back, so open dashboards do not exhaust the pool. FastAPI
-    sends a keep-alive comment while nothing changes.
+    connection for one query and gives it back, so open dashboards do not exhaust the pool. Each look
+    also checks the key again: once it is revoked or expired, an `end` event says so and the stream
+    closes (so does reaching `max_seconds`, with its own `end` event). FastAPI sends a keep-alive
+    comment while nothing changes.
     """
     loop = asyncio.get_running_loop()
     deadline = loop.time() + max_seconds
@@ -97,10 +115,16 @@ async def job_events(
         if text != last:
             last = text
             yield ServerSentEvent(event="job", id=data["updated_at"], raw_data=text, retry=2000)
-        if data["state"] in TERMINAL_STATES or loop.time() >= deadline or await request.is_disconnected():
+        if data["state"] in TERMINAL_STATES or await request.is_disconnected():
+            return
+        if loop.time() >= deadline:
+            yield _end(f"max_seconds ({max_seconds:g} s) reached; reconnect to follow the job further")
             return
         await asyncio.sleep(POLL_S)
-        data = await run_in_threadpool(_snapshot, request, job_id)
+        data, refused = await run_in_threadpool(_poll, request, job_id, principal.key_id)
+        if refused is not None:
+            yield _end(refused)
+            return
 
 
 @router.post("/controllers/{controller_id}/train", response_model=JobOut, status_code=202, responses=responses(404, 409, 422))

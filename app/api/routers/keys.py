@@ -11,7 +11,7 @@ from app.api.errors import ApiError
 from app.api.pagination import paginate
 from app.api.routers import API_PREFIX, responses
 from app.api.schemas import KeyCreate, KeyCreated, KeyOut, Page
-from app.registry.keys import create_key
+from app.registry.keys import active_admins, create_key
 from app.registry.models import ApiKey
 
 router = APIRouter(prefix=f"{API_PREFIX}/keys", tags=["keys"])
@@ -19,7 +19,7 @@ router = APIRouter(prefix=f"{API_PREFIX}/keys", tags=["keys"])
 
 @router.post("", status_code=201, response_model=KeyCreated, responses=responses())
 def create_api_key(spec: KeyCreate, session: SessionDep, _: AdminKey) -> JSONResponse:
-    row, plain = create_key(session, spec.scope, spec.label)
+    row, plain = create_key(session, spec.scope, spec.label, expires_at=spec.expires_at)
     session.commit()
     body = KeyCreated.model_validate({**KeyOut.model_validate(row, from_attributes=True).model_dump(), "key": plain})
     return JSONResponse(body.model_dump(mode="json"), status_code=201, headers={"Location": f"{router.prefix}/{row.id}"})
@@ -43,10 +43,18 @@ def get_api_key(key_id: PathId, session: SessionDep, _: AdminKey) -> KeyOut:
     return KeyOut.model_validate(_key(session, key_id), from_attributes=True)
 
 
-@router.delete("/{key_id}", status_code=204, responses=responses(404))
+@router.delete("/{key_id}", status_code=204, responses=responses(404, 409))
 def revoke_api_key(key_id: PathId, session: SessionDep, _: AdminKey) -> Response:
-    """Revoke a key for good (the bootstrap key too: a restart does not bring it back)."""
+    """Revoke a key for good (the bootstrap key too: a restart does not bring it back).
+
+    The last admin key that still works is not revoked (409): without one, no key could be made or
+    revoked through the API again. Create its successor first.
+    """
+    admins = active_admins(session, lock=True)  # held until commit: two racing revokes cannot both pass
     row = _key(session, key_id)
+    if any(a.id == row.id for a in admins) and len(admins) == 1:
+        raise ApiError(409, f"key {key_id} is the last active admin key; create another admin key "
+                            "(POST /api/v1/keys with scope admin) before revoking this one")
     row.revoked = True
     session.commit()
     return Response(status_code=204)
