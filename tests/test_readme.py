@@ -32,7 +32,8 @@ pytestmark = pytest.mark.slow
 BUDGETS = [(r"--episodes \d+", "--episodes 2"), (r"--seeds \d+", "--seeds 1"),
            (r'"episodes": \d+', '"episodes": 2'), (r'"eval_starts": \d+', '"eval_starts": 2'),
            (r'"similarity_samples": \d+', '"similarity_samples": 2'), (r'"schedule_episodes": \d+', '"schedule_episodes": 16'),
-           (r'"scan_starts": \d+', '"scan_starts": 1')]
+           (r'"scan_starts": \d+', '"scan_starts": 1'), (r"--scan-starts \d+", "--scan-starts 1"),
+           (r"--starts \d+", "--starts 2")]
 #: Options appended to commands that start so: fewer evaluation starts, the experiment's output in the
 #: test's folder (not docs/results/), a warm-up that fits 2 episodes (Fig. 8's runs need more than 10).
 EXTRA = {

@@ -70,6 +70,24 @@ def test_json_registration_errors_name_the_field(client, obj, body, field):
     assert field in [e["field"] for e in r.json()["errors"]]
 
 
+def test_a_schedule_out_of_its_bounds_is_refused_by_name_and_nothing_is_stored(client, obj):
+    """Step 14: a source controller may carry its searched gain schedule; it is checked before storing."""
+    from app.control.schedule import GainSchedule, ScheduleBounds
+
+    good = GainSchedule(0.6, 0.2, 0.5, 0.15, 0.55, 0.25, 0.3, 0.1, bounds=ScheduleBounds(scale_max=0.7)).to_dict()
+    before = len(client.get("/api/v1/controllers", params={"object_id": obj["id"]}).json()["items"])
+    for change, field in ((("contact_axial", 0.9), "metrics.schedule.parameters.contact_axial"),
+                          (("width_n", -1.0), "metrics.schedule.parameters.width_n")):
+        bad = {**good, "parameters": {**good["parameters"], change[0]: change[1]}}
+        r = client.post("/api/v1/controllers", json={"object_id": obj["id"], "gains": GAINS, "metrics": {"schedule": bad}})
+        assert r.status_code == 422, r.text
+        assert [e["field"] for e in r.json()["errors"]] == [field]
+        assert "outside the stable bounds" in r.json()["errors"][0]["reason"]
+    assert len(client.get("/api/v1/controllers", params={"object_id": obj["id"]}).json()["items"]) == before
+    r = client.post("/api/v1/controllers", json={"object_id": obj["id"], "gains": GAINS, "metrics": {"schedule": good}})
+    assert r.status_code == 201 and GainSchedule.from_dict(r.json()["metrics"]["schedule"]).to_dict() == good
+
+
 def test_agent_upload_and_download_with_digests(client, obj, api_server):
     actor, critic = weights(1), weights(2, "critic")
     r = _upload(client, obj["id"], actor, critic)

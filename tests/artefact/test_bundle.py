@@ -52,7 +52,9 @@ def bundle(agent_dir, tmp_path_factory) -> Path:
 def test_bundle_layout_and_manifest(bundle):
     with zipfile.ZipFile(bundle) as zf:
         names = set(zf.namelist())
-    assert names == {"manifest.json", "manifest.sha256", "policy.onnx", "policy.safetensors", "ros2_controllers.yaml", "README.md"}
+    runtime = {f"refit_runtime/{m}" for m in ("__init__.py", "controller.py", "schedule.py", "runtime.py")}
+    assert names == {"manifest.json", "manifest.sha256", "policy.onnx", "policy.safetensors", "ros2_controllers.yaml", "README.md",
+                     *runtime}
     manifest, files = read_verified(bundle)
     assert manifest["format_version"] == 1 and manifest["gains"] == GAINS
     assert set(manifest["files"]) == names - {"manifest.json", "manifest.sha256"}

@@ -189,8 +189,22 @@ async def _parse(request: Request) -> tuple[ControllerCreate, dict[str, UploadFi
     return spec, files
 
 
+def _schedule(spec: ControllerCreate) -> dict[str, Any] | None:
+    """A declared `metrics.schedule` (a gain schedule searched for this object, step 14) checked against its
+    bounds before anything is stored: 422 naming the parameter and the reason."""
+    from app.control.schedule import GainSchedule, ScheduleError
+
+    if "schedule" not in spec.metrics:
+        return None
+    try:
+        return GainSchedule.from_dict(spec.metrics["schedule"]).to_dict()
+    except ScheduleError as exc:
+        raise field_error(422, f"metrics.schedule.{exc.field}", exc.reason) from None
+
+
 def _register(session: Session, store: ArtefactStore, idem: Idempotency, spec: ControllerCreate, files: dict[str, UploadFile]) -> JSONResponse:
     network = _network(spec, files)
+    schedule = _schedule(spec)
     staged = _Staged(store)
     try:
         for part in AGENT_PARTS:
@@ -210,7 +224,8 @@ def _register(session: Session, store: ArtefactStore, idem: Idempotency, spec: C
                 session.add(Artefact(digest=digest, size_bytes=size, media_type=SAFETENSORS))
         row = Controller(
             object_id=spec.object_id, kind="source", name=spec.name, gains=spec.gains.model_dump(),
-            metrics=spec.metrics if network is None else {**spec.metrics, "network": network},
+            metrics={**spec.metrics, **({"network": network} if network is not None else {}),
+                     **({"schedule": schedule} if schedule is not None else {})},
             actor_digest=staged.digests.get("actor", (None,))[0], critic_digest=staged.digests.get("critic", (None,))[0],
             source_controller_ids=[],
         )
