@@ -1,7 +1,7 @@
 """API keys against a hostile reader of the database and a holder of a revoked key (issue 20).
 
 The registry is real (SQLite files, a PostgreSQL server for the migration) and so is the server:
-one `refit serve` process for the module, on loopback. Every wait is bounded.
+one `refit serve` process for the module, on loopback (`hostile_server`). Every wait is bounded.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from app.registry.keys import (
 )
 from app.registry.migrate import downgrade, upgrade
 from app.registry.models import ApiKey
-from servers import BOOTSTRAP_KEY, ApiServer, database_for, postgres_server, start_api, wait_until  # noqa: F401
+from servers import BOOTSTRAP_KEY, ApiServer, database_for, postgres_server, wait_until  # noqa: F401
 
 pytestmark = pytest.mark.services
 
@@ -189,11 +189,9 @@ def test_keys_made_before_the_migration_keep_working_and_are_upgraded_on_first_u
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory) -> Iterator[ApiServer]:
-    workdir = tmp_path_factory.mktemp("keys-server")
-    api = start_api(f"sqlite:///{workdir / 'refit.sqlite3'}", workdir)
-    yield api
-    api.stop()
+def server(hostile_server) -> ApiServer:
+    """The module's `refit serve` (tests/security/conftest.py, which checks that it survives)."""
+    return hostile_server.server
 
 
 def _key(server: ApiServer, scope: str, **extra) -> dict:
