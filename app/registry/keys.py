@@ -145,7 +145,7 @@ def find_key(session: Session, plain: str, now: dt.datetime | None = None) -> Ap
 
 def check_key_id(session: Session, key_id: int, now: dt.datetime | None = None) -> str | None:
     """Why the key with this id no longer admits its bearer (revoked, expired, gone), or None."""
-    row = session.get(ApiKey, key_id, populate_existing=True)
+    row = session.get(ApiKey, key_id)
     if row is None or row.revoked:
         return "the API key was revoked"
     if is_expired(row, now):
