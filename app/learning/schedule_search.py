@@ -178,21 +178,21 @@ def objective(returns: Sequence[float], cfg: ScheduleSearchConfig) -> float:
 
 
 def _stable_limit(rows: list[dict], growth: float) -> float:
-    """Largest scale, going up, that succeeds on every start without force growth (tuner's rule)."""
+    """Largest scale, going up, that succeeds on every start without force growth (tuner's rule); when
+    none does, the smallest scale tried (the search may then only go lower, never above what failed)."""
     by_scale = {r["scale"]: r for r in rows}
     limit = None
     for r in sorted(rows, key=lambda r: r["scale"]):
         half = by_scale.get(_nearest(by_scale, r["scale"] / 2.0))
         grows = half is not None and abs(half["scale"] * 2 - r["scale"]) < 1e-9 * r["scale"] and \
+            half["end_force_rms_n"] is not None and r["end_force_rms_n"] is not None and \
             r["end_force_rms_n"] > growth * half["end_force_rms_n"]
-        ok = r["success_rate"] == 1.0 and not grows
+        ok = r["success_rate"] == 1.0 and r["end_force_rms_n"] is not None and not grows
         if ok:
             limit = r["scale"]
         elif limit is not None:
             break
-    if limit is None:
-        raise RuntimeError("no scale of the ETCL gains inserts on every start: the object has no stable constant")
-    return float(limit)
+    return float(limit if limit is not None else min(r["scale"] for r in rows))
 
 
 def _nearest(by_scale: dict, s: float) -> float | None:
@@ -203,7 +203,8 @@ def _row(scale: float, eps: list[dict]) -> dict:
     rms = [e["end_force_rms_n"] for e in eps]
     return {"scale": float(scale), "mean_return": float(np.mean([e["return"] for e in eps])),
             "success_rate": float(np.mean([e["success"] for e in eps])),
-            "end_force_rms_n": float(np.mean(rms)) if all(v is not None for v in rms) else float("inf"),
+            # None when a start never reached full depth (JSON has no infinity; such a row is not stable)
+            "end_force_rms_n": float(np.mean(rms)) if all(v is not None for v in rms) else None,
             "peak_force_n": float(np.mean([e["peak_force_n"] for e in eps]))}
 
 

@@ -124,6 +124,11 @@ def test_stable_limit_follows_the_tuners_rule():
     assert _stable_limit(rows, 2.5) == 0.71  # x1 grows 25x against x0.5
     rows[2]["success_rate"] = 0.9
     assert _stable_limit(rows, 2.5) == 0.35  # the first failure going up ends the stable range
+    rows[3]["end_force_rms_n"] = None  # a start that never reached full depth: not stable either
+    assert _stable_limit(rows, 2.5) == 0.35
+    for r in rows:
+        r["success_rate"] = 0.5
+    assert _stable_limit(rows, 2.5) == 0.25  # nothing stable: never above the smallest scale tried
 
 
 @pytest.fixture(scope="module")
