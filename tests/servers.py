@@ -191,7 +191,7 @@ def start_api(database_url: str, workdir: Path, *, worker: bool = False, refit: 
     logf = open(log_path, "wb")
     proc = subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT, cwd=cwd or Path(__file__).resolve().parents[1])
     server = ApiServer(f"http://127.0.0.1:{port}", database_url, store, proc, log_path)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 120  # a readiness wait, not a timing: a loaded 2-core machine starts it slowly
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"API server exited with {proc.returncode}:\n{server.log()}")
