@@ -5,6 +5,7 @@ WORKDIR /src
 COPY pyproject.toml setup.py MANIFEST.in README.md ./
 COPY app ./app
 COPY workers ./workers
+COPY migrations ./migrations
 COPY models_store/seed ./models_store/seed
 RUN pip install --no-cache-dir "setuptools>=77" wheel && pip wheel --no-deps --no-build-isolation -w /dist .
 

@@ -14,7 +14,7 @@ $(BIN)/python:
 
 # Reinstall only when the project's metadata changed. torch is pinned to the CPU build that lies
 # on this machine's disk first, so that the range in pyproject does not pull a CUDA build.
-$(STAMP): pyproject.toml | $(BIN)/python
+$(STAMP): pyproject.toml setup.py | $(BIN)/python
 	$(BIN)/pip install -q "torch==2.13.0" || $(BIN)/pip install -q "torch>=2.4,<2.14"
 	$(BIN)/pip install -q -e ".[dev]"
 	touch $(STAMP)

@@ -1,8 +1,9 @@
 """Alembic from code: `upgrade`, `downgrade`, and `prestart` (migrations + bootstrap key).
 
-The migration scripts (`app/registry/migrations/`) and `alembic.ini` are package data: they are
-found with importlib.resources, so an installed wheel migrates exactly as the checkout does, and
-`refit db upgrade`, the server's start and the tests run the same scripts from any working folder.
+The migration scripts and `alembic.ini` live in the checkout's top-level `migrations/`, which the build
+maps into the package as `app.registry.migrations` (setup.py). They are found with importlib.resources,
+so an installed wheel migrates exactly as the checkout does, and `refit db upgrade`, the server's start
+and the tests run the same scripts from any working folder.
 """
 
 from __future__ import annotations
@@ -17,13 +18,10 @@ from app.settings import Settings
 
 
 
-def _resource(name: str) -> Path:
-    """A file or folder shipped in this package, as a path (the package is installed unzipped)."""
-    return Path(str(resources.files("app.registry").joinpath(name)))
-
-
-MIGRATIONS_DIR = _resource("migrations")
-ALEMBIC_INI = _resource("alembic.ini")
+#: Alembic's script folder: the checkout's migrations/ (editable install) or the wheel's copy; both are the
+#: package app.registry.migrations, installed unzipped, so the folder is a real path.
+MIGRATIONS_DIR = Path(str(resources.files("app.registry.migrations")))
+ALEMBIC_INI = MIGRATIONS_DIR / "alembic.ini"
 
 
 def alembic_config(url: str) -> Config:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
@@ -9,7 +11,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import create_engine, inspect
 
-from app.registry.migrate import alembic_config
+from app.registry.migrate import ALEMBIC_INI, MIGRATIONS_DIR, alembic_config
 from app.registry.models import Base
 
 
@@ -18,6 +20,16 @@ def empty_db_url(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'm.sqlite3'}"
     return request.getfixturevalue("postgres_server").create_database("refit_migrations")
+
+
+def test_the_checkout_runs_the_top_level_migrations_folder():
+    """The design card's layout: Alembic's files live in migrations/ at the top of the tree, and the editable
+    install runs exactly those (the wheel ships them as app.registry.migrations: tests/deploy/test_wheel.py)."""
+    repo = Path(__file__).resolve().parents[2]
+    assert MIGRATIONS_DIR == repo / "migrations"
+    assert ALEMBIC_INI == repo / "migrations" / "alembic.ini"
+    assert {p.name for p in MIGRATIONS_DIR.iterdir()} >= {"env.py", "script.py.mako", "versions"}
+    assert not (repo / "app" / "registry" / "migrations").exists()  # no second copy to drift from the first
 
 
 def _tables(url: str) -> set[str]:

@@ -63,6 +63,11 @@ def installed(tmp_path_factory) -> Path:
     return venv
 
 
+def _files(root: Path) -> list[str]:
+    """The files below `root`, relative to it, without compiled bytecode."""
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and "__pycache__" not in p.parts)
+
+
 def _env(workdir: Path) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH" and not k.startswith("REFIT_")}
     return {**env, "REFIT_DATABASE_URL": f"sqlite:///{workdir / 'refit.sqlite3'}", "REFIT_STORE_DIR": str(workdir / "store"),
@@ -76,6 +81,7 @@ def test_the_wheel_serves_loads_the_seed_and_runs_a_job(installed, tmp_path):
     where = _run([installed / "bin" / "python", "-c", "import app, app.registry.migrate as m; print(app.__file__); "
                   "print(m.MIGRATIONS_DIR)"], cwd=run_dir, env=env).stdout.split()
     assert all(Path(p).is_relative_to(installed) for p in where), where  # the wheel's copy, not the checkout's
+    assert _files(Path(where[1])) == _files(REPO / "migrations")  # the wheel ships every file of migrations/
 
     refit = [str(installed / "bin" / "refit")]
     api = start_api(env["REFIT_DATABASE_URL"], run_dir, worker=True, refit=refit, cwd=run_dir, REFIT_BROKER_URL="")
