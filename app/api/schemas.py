@@ -168,17 +168,17 @@ class ReconfigurationCreate(BaseModel):
     similarity_samples: int = Field(
         16, ge=1, le=256, description="Start states (in contact) of Algorithm 1 per source: its cost grows linearly "
         "with them, its bootstrap intervals narrow as 1/sqrt of them.")
-    with_direct_baseline: bool = Field(
-        False, description="Also train directly on the target with the same budget, for the learning-curve comparison."
-    )
-
-
     schedule_episodes: int = Field(
         480, ge=0, le=20_000, description="Episodes of the gain-schedule search (CMA-ES) that runs beside the "
         "learner (step 14); 0: no search (the paper's stages alone). The constant scan's 144 episodes come on top.")
     scan_starts: int = Field(
         16, ge=1, le=256, description="Seeded starts per scale of the constant scan (x1/8 to x2 of the ETCL gains), "
         "which picks the best constant and measures the stable limit that bounds the schedule.")
+    with_direct_baseline: bool = Field(
+        False, description="Also train directly on the target with the same budget, for the learning-curve comparison."
+    )
+
+
 class JobOut(BaseModel):
     id: int
     kind: Literal["reconfigure", "train"]
