@@ -6,11 +6,18 @@ it shows comes from the REST API. Section drawings are rendered here, server-sid
 `app.control.drawing.section_svg`, so the browser draws exactly what `refit geometry show --svg`
 draws. Plotly's bundle is served from the installed `plotly` Python package (no CDN, no copy in
 the tree), so the dashboard works on a machine without Internet access.
+
+Static files and Plotly go out gzip-compressed when the browser accepts it (compressed once per file
+version and kept in memory: plotly.min.js is 4.8 MB, 1.4 MB compressed), with an ETag and
+Cache-Control. Only these answers are compressed: a GZipMiddleware would also buffer the job's
+server-sent events.
 """
 
 from __future__ import annotations
 
+import gzip
 import hashlib
+import threading
 from functools import lru_cache
 from importlib.util import find_spec
 from pathlib import Path
@@ -19,6 +26,8 @@ from typing import Annotated
 from fastapi import APIRouter, Body, FastAPI, Request
 from fastapi.responses import FileResponse, HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
+from starlette.datastructures import Headers
+from starlette.types import Scope
 
 from app.api.deps import PathId, ReadKey, SessionDep
 from app.api.errors import ApiError
@@ -73,9 +82,48 @@ def plotly_bundle() -> Path:
     return path
 
 
+#: how long a browser may use a dashboard file without asking again; after that it revalidates (ETag)
+STATIC_MAX_AGE_S = 300
+PLOTLY_MAX_AGE_S = 86400
+
+
 @lru_cache(maxsize=4)
 def _etag(path: Path, mtime_ns: int) -> str:
     return '"' + hashlib.sha256(path.read_bytes()).hexdigest()[:32] + '"'
+
+
+@lru_cache(maxsize=64)
+def _gzipped(path: Path, mtime_ns: int) -> bytes:
+    """The file compressed (level 6: plotly.min.js in about 0.2 s, once per version of the file)."""
+    return gzip.compress(path.read_bytes(), compresslevel=6, mtime=0)
+
+
+def _accepts_gzip(headers: Headers) -> bool:
+    return any(part.split(";")[0].strip() in ("gzip", "*") for part in headers.get("accept-encoding", "").split(","))
+
+
+def compressed_file(path: Path, media_type: str, headers: dict[str, str], request_headers: Headers) -> Response:
+    """`path` with `headers`, gzip-compressed when the client accepts it (Vary says the answer depends on it)."""
+    headers = {**headers, "Vary": "Accept-Encoding"}
+    if _accepts_gzip(request_headers):
+        body = _gzipped(path, path.stat().st_mtime_ns)
+        return Response(body, media_type=media_type, headers={**headers, "Content-Encoding": "gzip"})
+    return FileResponse(path, media_type=media_type, headers=headers)
+
+
+class CompressedStaticFiles(StaticFiles):
+    """StaticFiles whose 200s are gzip-compressed (when accepted) and carry Cache-Control."""
+
+    async def get_response(self, path: str, scope: Scope) -> Response:
+        response = await super().get_response(path, scope)
+        cache = {"Cache-Control": f"public, max-age={STATIC_MAX_AGE_S}"}
+        if response.status_code == 304:
+            response.headers.update(cache)
+        if not isinstance(response, FileResponse) or response.status_code != 200:
+            return response
+        keep = {k: response.headers[k] for k in ("etag", "last-modified") if k in response.headers}
+        media = response.media_type or "application/octet-stream"
+        return compressed_file(Path(response.path), media, {**keep, **cache}, Headers(scope=scope))
 
 
 def _page() -> FileResponse:
@@ -97,10 +145,10 @@ def favicon() -> FileResponse:
 def plotly_js(request: Request) -> Response:
     path = plotly_bundle()
     etag = _etag(path, path.stat().st_mtime_ns)
-    headers = {"ETag": etag, "Cache-Control": "public, max-age=86400"}
+    headers = {"ETag": etag, "Cache-Control": f"public, max-age={PLOTLY_MAX_AGE_S}"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
-    return FileResponse(path, media_type="text/javascript", headers=headers)
+    return compressed_file(path, "text/javascript", headers, request.headers)
 
 
 @router.get("/docs")
@@ -141,4 +189,15 @@ def preview_section_svg(spec: Annotated[AssemblyObject, Body()], _: ReadKey) -> 
 def mount_web(app: FastAPI) -> None:
     """Add the dashboard to the API app: pages at `/`, assets at `/static`."""
     app.include_router(router)
-    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    app.mount("/static", CompressedStaticFiles(directory=STATIC_DIR), name="static")
+    threading.Thread(target=_warm_plotly, name="gzip-plotly", daemon=True).start()
+
+
+def _warm_plotly() -> None:
+    """Compress plotly.min.js in the background at start-up, so that the first page load does not wait for it."""
+    try:
+        path = plotly_bundle()
+        _etag(path, path.stat().st_mtime_ns)
+        _gzipped(path, path.stat().st_mtime_ns)
+    except ApiError:
+        pass  # no plotly: its route says so when asked

@@ -42,6 +42,13 @@ class SeededRegistry:
     old_job_id: int = 0
     old_result: dict | None = None
     agent_sizes: dict[str, int] | None = None
+    #: step 14's jobs: a schedule search alone whose schedule ships, one whose learned policy ships, a
+    #: cancelled one; job id -> its result, and the controller each registered
+    schedule_job_id: int = 0
+    policy_job_id: int = 0
+    cancelled_job_id: int = 0
+    results: dict[int, dict] | None = None
+    controllers: dict[int, int] | None = None
 
 
 def _evaluation(rng: np.random.Generator, starts: int, **extra) -> dict:
@@ -50,6 +57,55 @@ def _evaluation(rng: np.random.Generator, starts: int, **extra) -> dict:
             "mean_force_n": float(rng.uniform(0.05, 0.3)), "peak_force_n": float(rng.uniform(1, 5)),
             "mean_moment_nm": float(rng.uniform(1e-4, 1e-3)), "end_force_rms_n": float(rng.uniform(0.01, 0.2)),
             "mean_steps": float(rng.uniform(200, 400)), **extra}
+
+
+CHAMPION_RULE = ("the highest mean return on the evaluation's seeded starts (never the search's), ties broken "
+                 "by the lower mean peak contact force")
+#: the constant scan's scales (x1/8 ... x2 by sqrt 2, app/learning/schedule_search.py ScanConfig)
+SCAN_SCALES = [2.0 ** (k / 2) for k in range(-6, 3)]
+SCHEDULE = {"parameters": {"contact_lateral": 0.9, "free_lateral": 0.2, "contact_axial": 0.7, "free_axial": 0.3,
+                           "contact_tilt": 0.8, "free_tilt": 0.25, "threshold_n": 0.4, "width_n": 0.1},
+            "bounds": {"scale_min": 0.05, "scale_max": 1.0, "threshold_min_n": 0.05, "threshold_max_n": 3.0,
+                       "width_min_n": 0.02, "width_max_n": 1.0}, "force_unit_n": 10.0}
+
+
+def _per_start(rng: np.random.Generator, starts: int, mean: float) -> dict:
+    return {"return": (mean + rng.normal(0, 2, starts)).tolist(), "peak_force_n": rng.uniform(1, 5, starts).tolist(),
+            "success": [True] * starts}
+
+
+def step14_evaluation(rng: np.random.Generator, starts: int = 100, champion: str = "policy", best_scale: float = 0.5,
+                      policy: bool = True, schedule: bool = False) -> dict:
+    """The result's `evaluation` as step 14 writes it: the policy's own metrics at the top level (when a
+    policy was trained), `baselines` of the constant ETCL gains, the best constant (its scan in `search`)
+    and the schedule, the champion and its rule, and the champion's paired difference to the best constant."""
+    def ev(mean: float, **extra) -> dict:
+        e = _evaluation(rng, starts, **extra)
+        e["mean_return"] = mean
+        return {**e, "per_start": _per_start(rng, starts, mean)}
+
+    means = {"policy": -31.0, "constant_etcl": -35.0, "best_constant": -25.0, "schedule": -28.0}
+    means[champion] = -20.0
+    scan = {f"{s:.4g}": -30.0 - 8 * abs(np.log2(s / best_scale)) for s in SCAN_SCALES}
+    baselines = {"constant_etcl": ev(means["constant_etcl"], gain_scale=1.0),
+                 "best_constant": ev(means["best_constant"], gain_scale=best_scale,
+                                     search={"starts": 16, "seed_range": "search_seed(0...)", "stable_limit": 1.0, "mean_return": scan})}
+    if schedule:
+        baselines["schedule"] = {**ev(means["schedule"]), "schedule": SCHEDULE}
+    out = {**({k: v for k, v in ev(means["policy"]).items() if k != "per_start"} if policy else {}),
+           "champion": champion, "champion_rule": CHAMPION_RULE, "baselines": baselines}
+    if champion != "best_constant":
+        out["vs_best_constant"] = {"mean_difference": means[champion] - means["best_constant"], "interval_90": [3.1, 6.8],
+                                   "relative": (means[champion] - means["best_constant"]) / abs(means["best_constant"]),
+                                   "fraction_better": 0.83, "starts": starts}
+    return out
+
+
+def schedule_search_record(generations: int = 10) -> dict:
+    """`result.schedule` as the schedule stage writes it (what the dashboard reads of it)."""
+    return {"schedule": SCHEDULE, "searched": True, "episodes": 48 * generations,
+            "generations": [{"generation": g, "best_fitness": -30.0 + 8 * (1 - 0.7 ** g), "episodes_done": 48 * (g + 1),
+                             "mean_parameters": SCHEDULE["parameters"]} for g in range(generations)]}
 
 
 def step8_evaluation(rng: np.random.Generator, starts: int = 100, champion: str = "policy") -> dict:
@@ -162,10 +218,47 @@ def seed_registry(server: ApiServer, rng_seed: int = 7) -> SeededRegistry:
                       params={"target_object_id": object_ids[target.name], "source_controller_ids": sources[:2], "episodes": 40, "seed": 1,
                               "law": "theorem", "method": "equal"})
             s.add(old)
+            s.flush()
+            results, controllers = {}, {}
+            timings = {"etcl": 0.2, "similarity": 64.0, "transfer": 60.0, "schedule": 40.0, "evaluate": 30.0, "package": 3.0}
+            started = now - dt.timedelta(seconds=197)
+            for method, champion, kwargs, label, eval_starts in (
+                    ("schedule", "schedule", {"policy": False, "schedule": True}, "gain schedule", 20),
+                    ("equal", "policy", {"schedule": True}, "learned policy", 100)):
+                res = {"etcl": etcl, "evaluation": step14_evaluation(rng, eval_starts, champion, **kwargs), "schedule": schedule_search_record(),
+                       "test_episode": result["test_episode"], "artefact": result["artefact"], "timings": timings}
+                if method != "schedule":
+                    res["training"] = {"returns": returns, "warmup_episodes": 10, "method": method}
+                params = {"target_object_id": object_ids[target.name], "source_controller_ids": sources, "episodes": 60, "seed": 3,
+                          "law": "theorem", "method": method, "eval_starts": eval_starts, "similarity_samples": 8,
+                          "schedule_episodes": 480, "scan_starts": 16}
+                j = Job(kind="reconfigure", state="succeeded", stage="done", progress=1.0, message="succeeded", target_object_id=object_ids[target.name],
+                        result=res, started_at=started, finished_at=now, params=params)
+                s.add(j)
+                s.flush()
+                c_row = Controller(object_id=object_ids[target.name], kind="reconfigured", name=f"{target.name} ({label}, job {j.id})",
+                                   gains=etcl["gains"], parent_job_id=j.id, source_controller_ids=sources, bundle_digest=bundle_digest,
+                                   metrics={"evaluation": res["evaluation"], "shipped": champion,
+                                            **({"schedule": SCHEDULE} if champion == "schedule" else {})})
+                s.add(c_row)
+                s.flush()
+                j.result = {**res, "controller_id": c_row.id}
+                results[j.id], controllers[j.id] = j.result, c_row.id
+            schedule_id, policy_id = list(results)
+            # cancelled during training: the stages it finished, and the episodes it trained
+            cancelled = Job(kind="reconfigure", state="cancelled", stage="transfer", progress=0.3, message="cancelled by the client",
+                            target_object_id=object_ids[target.name], started_at=started, finished_at=now,
+                            params={"target_object_id": object_ids[target.name], "source_controller_ids": sources[:2], "episodes": 60, "seed": 4,
+                                    "law": "theorem", "method": "wdpd", "eval_starts": 50, "similarity_samples": 16},
+                            result={"etcl": etcl, "timings": {"etcl": 0.2, "similarity": 30.0},
+                                    "live": {"episode": 29, "episodes": 60, "last_return": returns[28], "returns": returns[:29]}})
+            s.add(cancelled)
             s.commit()
-            job_id, ctrl_id, old_id = job.id, ctrl.id, old.id
+            results[cancelled.id] = cancelled.result
+            job_id, ctrl_id, old_id, cancelled_id = job.id, ctrl.id, old.id, cancelled.id
     finally:
         db.dispose()
     return SeededRegistry(object_ids, sources, names, job_id, ctrl_id, {**result, "controller_id": ctrl_id}, digests,
-                          old_job_id=old_id, old_result=old_result, agent_sizes=sizes)
+                          old_job_id=old_id, old_result=old_result, agent_sizes=sizes, schedule_job_id=schedule_id,
+                          policy_job_id=policy_id, cancelled_job_id=cancelled_id, results=results, controllers=controllers)
 

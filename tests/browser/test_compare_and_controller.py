@@ -1,4 +1,4 @@
-"""Step 12's comparison of runs and the controller page, and every page at 1280 and 800 px."""
+"""Step 12's comparison of runs and the controller page (every page at 1400, 800 and 390 px: test_what_ships.py)."""
 
 from __future__ import annotations
 
@@ -39,27 +39,29 @@ def test_select_runs_and_see_their_curves_overlaid_and_their_metrics_in_one_tabl
             assert by[(f"#{jid} {method}", "raw")] == pytest.approx(returns)
             assert by[(f"#{jid} {method}", "smoothed")] == pytest.approx(moving_average(returns, 10).tolist())
             assert by[(f"#{jid} {method}", "evaluation")] == pytest.approx([result["evaluation"]["mean_return"]])
-        rows = page.locator("#compare-table tbody tr")
-        expect(rows).to_have_count(2)
-        cell = lambda jid, col: page.locator(f'#compare-table tr[data-job-id="{jid}"] td[data-col="{col}"]').inner_text()  # noqa: E731
+        columns = page.locator("#compare-table thead th[data-job-id]")
+        expect(columns).to_have_count(2)
+        cell = lambda jid, row: page.locator(f'#compare-table td[data-job-id="{jid}"][data-row="{row}"]').inner_text()  # noqa: E731
         ev = seeded.result["evaluation"]
+        shipped = ev["baselines"]["best_constant"]  # the champion: its own metrics are shown
         assert cell(new, "method") == "WDPD (paper)" and cell(old, "method") == "equal weights"
         assert cell(new, "seed") == "0" and cell(old, "seed") == "1" and cell(new, "episodes") == "60" and cell(old, "episodes") == "40"
         assert cell(new, "sources") == str(len(seeded.source_ids)) and cell(old, "sources") == "2"
-        assert shown_value(cell(new, "success"), "%") == pytest.approx(ev["success_rate"])
-        assert shown_value(cell(new, "mean force"), "N") == pytest.approx(ev["mean_force_n"], rel=5e-3)
-        assert shown_value(cell(new, "final-hold RMS"), "N") == pytest.approx(ev["end_force_rms_n"], rel=5e-3)
-        assert shown_value(cell(new, "best constant return"), "") == pytest.approx(ev["baselines"]["best_constant"]["mean_return"], rel=5e-3)
-        assert cell(new, "champion") == "best constant gains"
-        assert cell(old, "champion") == "not recorded" and cell(old, "final-hold RMS") == "not recorded"
-        assert cell(old, "best constant return") == "not recorded"
+        assert shown_value(cell(new, "success"), "%") == pytest.approx(shipped["success_rate"])
+        assert shown_value(cell(new, "mean_force"), "N") == pytest.approx(shipped["mean_force_n"], rel=5e-3)
+        assert shown_value(cell(new, "hold_rms"), "N") == pytest.approx(shipped["end_force_rms_n"], rel=5e-3)
+        assert shown_value(cell(new, "policy_return"), "") == pytest.approx(ev["mean_return"], rel=5e-3)
+        assert cell(new, "best_constant_return").startswith(f"{shipped['mean_return']:.4g}")
+        assert cell(new, "champion") == "best constant gains (ETCL × 1.5)"
+        assert cell(old, "champion") == "not recorded" and cell(old, "hold_rms") == "not recorded"
+        assert cell(old, "best_constant_return") == "not recorded"
         page.wait_for_load_state("networkidle")
         screenshot(page, "compare")
         # the selection is in the address: reloading shows the same comparison; unticking drops a run
         page.reload()
-        expect(page.locator("#compare-table tbody tr")).to_have_count(2)
+        expect(page.locator("#compare-table thead th[data-job-id]")).to_have_count(2)
         page.uncheck(f'#compare-picker input[data-job-id="{old}"]')
-        expect(page.locator("#compare-table tbody tr")).to_have_count(1)
+        expect(page.locator("#compare-table thead th[data-job-id]")).to_have_count(1)
         assert page.evaluate("location.hash") == f"#/compare/{new}"
         _clean(log)
 
@@ -68,7 +70,7 @@ def test_an_unknown_job_in_the_comparison_is_named_and_left_out(browser, web_ser
     with open_page(browser, web_server, web_server.admin_key) as (page, log):
         page.goto(f"{web_server.base_url}/#/compare/{seeded.job_id},9999")
         expect(page.locator(".notice.error")).to_contain_text("No reconfiguration #9999")
-        expect(page.locator("#compare-table tbody tr")).to_have_count(1)
+        expect(page.locator("#compare-table thead th[data-job-id]")).to_have_count(1)
         _clean(log)
 
 
@@ -102,28 +104,7 @@ def test_the_controller_page_links_its_lineage_and_shows_its_evaluation_and_bund
         # a source in the lineage opens its own page, which lists what was transferred from it
         links.first.click()
         expect(page.locator("#controller-title")).to_contain_text(f"Controller #{seeded.source_ids[0]}")
-        expect(page.locator("#controller-children a")).to_have_text(f"A5-pentagon reconfigured (#{cid})")
-        assert page.locator('#artefact-table tr[data-part="actor"] [data-size="actor"]').inner_text() == f"{seeded.agent_sizes['actor']} B"
-        _clean(log)
-
-
-def _pages(s: SeededRegistry) -> list[tuple[str, str, str]]:
-    return [("objects", "#/objects", "#object-list .card .section svg"), ("controllers", "#/controllers", "#controller-table"),
-            ("controller", f"#/controllers/{s.reconfigured_id}", "#artefact-table"), ("jobs", "#/jobs", "#job-table tbody tr"),
-            ("job", f"#/jobs/{s.job_id}", "#tcp-trajectory .main-svg"), ("job-old", f"#/jobs/{s.old_job_id}", "#learning-curve .main-svg"),
-            ("compare", f"#/compare/{s.job_id},{s.old_job_id}", "#compare-curves .main-svg")]
-
-
-@pytest.mark.parametrize("width", [1280, 800])
-def test_every_page_fits_the_window_down_to_800_px(browser, web_server, seeded, width):
-    """No page is wider than the window (wide tables scroll inside their panel); a screenshot of each."""
-    with open_page(browser, web_server, web_server.admin_key) as (page, log):
-        page.set_viewport_size({"width": width, "height": 900})
-        for name, fragment, ready in _pages(seeded):
-            page.goto(f"{web_server.base_url}/{fragment}")
-            page.wait_for_selector(ready)
-            page.wait_for_load_state("networkidle")
-            overflow = page.evaluate("document.documentElement.scrollWidth - document.documentElement.clientWidth")
-            assert overflow <= 0, f"{name} is {overflow} px wider than a {width} px window"
-            screenshot(page, f"{name}-{width}")
+        expect(page.locator("#controller-children a").first).to_have_text(f"A5-pentagon reconfigured (#{cid})")
+        n = seeded.agent_sizes["actor"]
+        assert page.locator('#artefact-table tr[data-part="actor"] [data-size="actor"]').inner_text() == (f"{n} B" if n < 1024 else f"{n / 1024:.1f} KiB")
         _clean(log)

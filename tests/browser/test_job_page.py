@@ -16,7 +16,7 @@ from browser.harness import open_page, screenshot, shown_value
 from browser.seed import SeededRegistry, seed_registry
 from servers import ApiServer
 
-LABELS = {"policy": "reconfigured policy", "constant_etcl": "constant ETCL gains", "best_constant": "best constant gains"}
+LABELS = {"policy": "learned policy", "constant_etcl": "constant ETCL gains", "best_constant": "best constant gains"}
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def _clean(log) -> None:
 
 
 METRIC_UNITS = {"success_rate": "%", "mean_return": "", "mean_force_n": "N", "peak_force_n": "N", "end_force_rms_n": "N",
-                "mean_moment_nm": "N m", "mean_steps": "", "starts": ""}
+                "mean_moment_nm": "N m", "mean_steps": "s", "starts": ""}
 
 
 def test_header_names_the_method_target_and_sources_and_the_champion(browser, web_server, seeded):
@@ -41,7 +41,7 @@ def test_header_names_the_method_target_and_sources_and_the_champion(browser, we
         for i, (cid, name) in enumerate(zip(seeded.source_ids, seeded.source_names)):
             assert links.nth(i).get_attribute("href") == f"#/controllers/{cid}"
             assert name in links.nth(i).inner_text()
-        expect(page.locator("#job-champion")).to_have_text("best constant gains")
+        expect(page.locator("#job-champion")).to_have_text("best constant gains (ETCL × 1.5)")
         _clean(log)
 
 
@@ -55,7 +55,8 @@ def test_the_policy_and_both_baselines_side_by_side_with_the_champion_marked(bro
         for key, unit in METRIC_UNITS.items():
             for controller, values in columns.items():
                 cell = table.locator(f'tr[data-metric="{key}"] td[data-controller="{controller}"]')
-                assert shown_value(cell.inner_text(), unit) == pytest.approx(values[key], rel=5e-3), (key, controller)
+                expected = values[key] * 0.01 if key == "mean_steps" else values[key]  # shown in seconds (10 ms periods)
+                assert shown_value(cell.inner_text(), unit) == pytest.approx(expected, rel=5e-3), (key, controller)
         champion = table.locator('th.is-champion')
         expect(champion).to_have_count(1)
         assert "best constant gains (ETCL × 1.5)" in champion.inner_text() and "champion" in champion.inner_text()
@@ -214,7 +215,7 @@ def test_the_job_form_can_ask_for_the_direct_baseline(browser, web_server, seede
         page.check("#job-direct")
         page.click("#job-submit")
         expect(page.locator("#job-form-result .notice.ok")).to_contain_text("Queued job")
-        job_id = int(page.locator("#job-form-result").inner_text().split("#")[1].rstrip("."))
+        job_id = int(page.locator("#job-queued-link").get_attribute("data-job-id"))
         with web_server.client(web_server.admin_key) as c:
             params = c.get(f"/api/v1/reconfigurations/{job_id}").json()["params"]
         assert params["with_direct_baseline"] is True and params["episodes"] == 3

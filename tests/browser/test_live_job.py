@@ -19,8 +19,9 @@ pytestmark = [
     pytest.mark.skipif(not (REPO / "app/pipeline/runner.py").exists(),
                        reason="needs step 5's pipeline (app/pipeline/runner.py) and the embedded worker of `refit serve`"),
 ]
-#: A job small enough for a 2-core CI machine: two sources, a few episodes, a short evaluation.
-EPISODES, EVAL_STARTS, N_SOURCES, SIMILARITY_STARTS = 4, 2, 2, 2
+#: A job small enough for a 2-core CI machine: two sources, a few episodes, a short evaluation, no schedule
+#: search and a short constant scan; 4 similarity starts, the fewest the form accepts.
+EPISODES, EVAL_STARTS, N_SOURCES, SIMILARITY_STARTS, SCHEDULE_EPISODES, SCAN_STARTS = 4, 2, 2, 4, 0, 2
 
 
 def _register_sources(server: ApiServer) -> None:
@@ -76,9 +77,11 @@ def test_start_a_small_reconfiguration_and_watch_it_until_done(browser, embedded
         page.fill("#job-episodes", str(EPISODES))
         page.fill("#job-eval-starts", str(EVAL_STARTS))
         page.fill("#job-similarity-samples", str(SIMILARITY_STARTS))
+        page.fill("#job-schedule-episodes", str(SCHEDULE_EPISODES))
+        page.fill("#job-scan-starts", str(SCAN_STARTS))
         page.click("#job-submit")
         expect(page.locator("#job-form-result .notice.ok")).to_contain_text("Queued job")
-        job_id = int(page.locator("#job-form-result").inner_text().split("#")[1].rstrip("."))
+        job_id = int(page.locator("#job-queued-link").get_attribute("data-job-id"))
         row = page.locator(f'#job-table tr[data-job-id="{job_id}"]')
         # progress is shown while it runs: a stage and a fraction, live, without reloading the page
         try:

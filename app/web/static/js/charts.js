@@ -1,7 +1,30 @@
-// Plotly figures of a reconfiguration result (the job `result` contract of step 5); pure builders.
+// Plotly figures of a reconfiguration result (the job `result` contract of step 5); pure builders,
+// and `plot`, which loads Plotly (4.8 MB) the first time a page draws a chart, so that pages without
+// charts (and the first paint of those with charts) do not wait for it.
 const DIM_LABEL = { x: "x", y: "y", z: "z", alpha: "α", beta: "β", gamma: "γ" };
 const FONT = { family: "system-ui, DejaVu Sans, sans-serif", size: 12 };
 export const CONFIG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["lasso2d", "select2d"] };
+let plotlyLoading = null;
+
+/** Load /vendor/plotly.min.js once; resolves when `window.Plotly` is there. */
+export function loadPlotly() {
+  if (globalThis.Plotly) return Promise.resolve(globalThis.Plotly);
+  plotlyLoading ||= new Promise((resolve, reject) => {
+    const s = document.createElement("script");
+    s.src = "/vendor/plotly.min.js";
+    s.onload = () => resolve(globalThis.Plotly);
+    s.onerror = () => { plotlyLoading = null; reject(new Error("the charting library (/vendor/plotly.min.js) did not load")); };
+    document.head.append(s);
+  });
+  return plotlyLoading;
+}
+
+/** Draw (or redraw, `Plotly.react`) `figure` into `div` once Plotly is loaded; a failure is said in the div. */
+export function plot(div, figure) {
+  return loadPlotly().then((P) => P.react(div, figure.data, figure.layout, CONFIG))
+    .catch((e) => { div.textContent = e.message; div.classList.add("field-error"); });
+}
+
 const base = (extra) => ({ font: FONT, margin: { l: 70, r: 20, t: 30, b: 50 }, paper_bgcolor: "#fff", plot_bgcolor: "#fff", ...extra });
 
 /** Row labels of the heatmap: source name and controller id (names alone may repeat). */
@@ -200,4 +223,71 @@ export function etclChart(etcl) {
       margin: { l: 70, r: 20, t: 30, b: 60 },
     }),
   };
+}
+
+/** The dimension groups of a gain schedule (app/control/schedule.py GROUPS) and their colours. */
+export const SCHEDULE_GROUPS = [["lateral", "lateral (x, y)", "#1f5f99"], ["axial", "axial (z)", "#c0392b"], ["tilt", "tilt (α, β)", "#2e8b57"]];
+
+/** s = free + (contact - free) * sigmoid((|F| - threshold) / width) (app/control/schedule.py). */
+export function scheduleScale(p, group, forceN) {
+  const w = 0.5 * (1 + Math.tanh(0.5 * (forceN - p.threshold_n) / p.width_n));
+  return p[`free_${group}`] + (p[`contact_${group}`] - p[`free_${group}`]) * w;
+}
+
+/** A gain schedule: scale of the ETCL gains against the filtered contact force, one line per group,
+ *  the best constant (dashed) and the stable limit (dotted) beside it (app/sim/plots.py schedule_plot). */
+export function schedulePlot(schedule, { bestConstant = null, height = 340 } = {}) {
+  const p = schedule.parameters;
+  const hi = Math.max(3 * p.threshold_n + 4 * p.width_n, 1);
+  const force = Array.from({ length: 121 }, (_, i) => (hi * i) / 120);
+  const data = SCHEDULE_GROUPS.map(([g, name, color]) => ({
+    type: "scatter", mode: "lines", name, x: force, y: force.map((f) => scheduleScale(p, g, f)), line: { color, width: 2.5 },
+    hovertemplate: `${name}<br>|F| %{x:.3g} N: × %{y:.3g} ETCL<extra></extra>`, meta: { role: "group", group: g },
+  }));
+  const limit = schedule.bounds && schedule.bounds.scale_max;
+  const line = (name, y, color, dash, role) => data.push({ type: "scatter", mode: "lines", name, x: [0, hi], y: [y, y], line: { color, dash, width: 1.5 },
+    hovertemplate: `${name}<extra></extra>`, meta: { role } });
+  if (typeof bestConstant === "number") line(`best constant × ${Number(bestConstant.toPrecision(3))}`, bestConstant, "#555", "dash", "best_constant");
+  if (typeof limit === "number") line(`stable limit × ${Number(limit.toPrecision(3))}`, limit, "#d35400", "dot", "stable_limit");
+  const top = Math.max(limit || 0, bestConstant || 0, ...data.flatMap((t) => t.y)) * 1.15;
+  return {
+    data,
+    layout: base({
+      height, xaxis: { title: { text: "filtered contact force |F| [N]" }, range: [0, hi] }, yaxis: { title: { text: "gain scale (× ETCL)" }, range: [0, top] },
+      shapes: [{ type: "line", x0: p.threshold_n, x1: p.threshold_n, y0: 0, y1: 1, yref: "paper", line: { color: "#888", width: 1 } }],
+      annotations: [{ x: p.threshold_n, y: 1, yref: "paper", text: `threshold ${Number(p.threshold_n.toPrecision(3))} N`, showarrow: false, xanchor: "left", yanchor: "top", font: { size: 11, color: "#666" } }],
+      legend: { orientation: "h", y: -0.25 }, margin: { l: 60, r: 20, t: 20, b: 95 },
+    }),
+  };
+}
+
+/** The schedule search (CMA-ES): the best objective of each generation against the episodes spent. */
+export function searchCurve(generations, { height = 300 } = {}) {
+  const x = generations.map((g) => g.episodes_done ?? g.generation + 1);
+  const y = generations.map((g) => g.best_fitness);
+  const best = y.reduce((acc, v, i) => [...acc, i ? Math.max(acc[i - 1], v) : v], []);
+  return {
+    data: [
+      { type: "scatter", mode: "lines+markers", name: "best of the generation", x, y, line: { color: "#1f5f99" }, marker: { size: 5 },
+        hovertemplate: "after %{x} episodes: %{y:.4g}<extra></extra>", meta: { role: "generation" } },
+      { type: "scatter", mode: "lines", name: "best so far", x, y: best, line: { color: "#2e8b57", dash: "dot" }, hovertemplate: "best so far %{y:.4g}<extra></extra>", meta: { role: "best" } },
+    ],
+    layout: base({ height, xaxis: { title: { text: "search episodes" } }, yaxis: { title: { text: "objective (return; higher is better)" } },
+      legend: { orientation: "h", y: -0.3 }, margin: { l: 70, r: 20, t: 20, b: 90 } }),
+  };
+}
+
+/** The best-constant scan: mean return per scale of the ETCL gains (log axis), the winner marked,
+ *  the stable limit as a line. `points` is [[scale, mean_return], ...]. */
+export function scanPlot(points, { winner = null, stableLimit = null, height = 260 } = {}) {
+  const sorted = [...points].sort((a, b) => a[0] - b[0]);
+  const data = [{ type: "scatter", mode: "lines+markers", name: "mean return", x: sorted.map((p) => p[0]), y: sorted.map((p) => p[1]),
+    line: { color: "#1f5f99" }, marker: { size: 7 }, hovertemplate: "× %{x:.3g} ETCL: mean return %{y:.4g}<extra></extra>", meta: { role: "scan" } }];
+  const w = sorted.find((p) => winner !== null && Math.abs(p[0] - winner) <= 1e-6 * winner);
+  if (w) data.push({ type: "scatter", mode: "markers", name: "best constant", x: [w[0]], y: [w[1]], marker: { size: 13, symbol: "star", color: "#d68910" },
+    hovertemplate: "best constant × %{x:.3g}<extra></extra>", meta: { role: "winner" } });
+  const shapes = typeof stableLimit === "number" ? [{ type: "line", x0: stableLimit, x1: stableLimit, y0: 0, y1: 1, yref: "paper", line: { color: "#d35400", dash: "dot", width: 1.5 } }] : [];
+  const annotations = shapes.length ? [{ x: Math.log10(stableLimit), y: 0, yref: "paper", text: "stable limit", showarrow: false, xanchor: "right", yanchor: "bottom", font: { size: 11, color: "#d35400" } }] : [];
+  return { data, layout: base({ height, showlegend: false, shapes, annotations,
+    xaxis: { title: { text: "gain scale (× ETCL)" }, type: "log", tickvals: sorted.map((p) => p[0]), ticktext: sorted.map((p) => String(Number(p[0].toPrecision(2)))), tickangle: 0 }, yaxis: { title: { text: "mean return" } }, margin: { l: 60, r: 15, t: 15, b: 50 } }) };
 }

@@ -1,9 +1,24 @@
-// One controller: its gains, its lineage as links, its evaluation and its bundle (size, sha256, download).
+// One controller: what it is (for a reconfigured one: what its bundle ships, and why), its gains, its
+// lineage as links, its evaluation and its bundle (size, sha256, download).
 import { api, listAll } from "./api.js";
 import { badge, bytes, fmt, h, kv, loadOrExplain, table } from "./dom.js";
 import { downloadItem } from "./controllers.js";
-import { championLine, evaluationTable, METRICS } from "./evaluation.js";
+import { championLine, evaluations, evaluationTable, METRICS, searchPanel, shippedLabel, shipsPanel } from "./evaluation.js";
 import { controllerLink } from "./job.js";
+import { objectLink } from "./jobs.js";
+
+/** What a reconfigured controller's stored gains K are, given what ships. */
+function gainsNote(c, ev) {
+  const e = evaluations(ev);
+  const shipped = (c.metrics || {}).shipped || e.champion;
+  const champ = shipped && e[shipped];
+  if ((shipped === "best_constant" || shipped === "constant_etcl") && champ && typeof champ.gain_scale === "number") {
+    return `K = the job's ETCL gains × ${fmt(champ.gain_scale, 3)} (γ unscaled): the constant gains the bundle ships.`;
+  }
+  if (shipped === "schedule") return "K = the job's ETCL gains; the bundle's gain schedule scales them with the contact force (see below).";
+  if (shipped === "policy") return "K = the job's ETCL gains; the bundle's learned policy revises them every 10 ms control period.";
+  return c.kind === "source" ? "The source controller's gains." : null;
+}
 
 const DIMS = ["x", "y", "z", "alpha", "beta", "gamma"];
 const UNIT = { x: "m/N", y: "m/N", z: "m/N", alpha: "rad/(N m)", beta: "rad/(N m)", gamma: "rad/(N m)" };
@@ -20,21 +35,27 @@ export async function renderController(view, id) {
   const obj = objects.find((o) => o.id === c.object_id);
   const children = controllers.filter((x) => (x.source_controller_ids || []).includes(c.id));
   const ev = (c.metrics || {}).evaluation;
-  view.replaceChildren(
+  const ships = c.kind === "reconfigured" ? shippedLabel(ev) : null;
+  const note = gainsNote(c, ev);
+  view.replaceChildren(...[
     h("h1", { id: "controller-title" }, `Controller #${c.id}: ${c.name || "unnamed"} `, badge(c.kind)),
+    ships ? h("p", { id: "controller-ships" }, "Its bundle ships: ", h("strong", {}, ships), ".") : null,
     h("div", { class: "row wrap" },
       h("section", { class: "panel", id: "controller-lineage" }, h("h2", {}, "Lineage"), kv([
-        ["object", h("a", { href: "#/objects" }, obj ? `${obj.name} (#${obj.id})` : `#${c.object_id}`)],
+        ["object", objectLink(c.object_id, obj && obj.name)],
         ["transferred from", c.source_controller_ids.length ? h("span", { class: "lineage" }, c.source_controller_ids.map((s, i) => [i ? ", " : "", controllerLink(s, byId[s])])) : h("span", { class: "muted" }, c.kind === "source" ? "– (a source controller)" : "–")],
         ["by job", c.parent_job_id ? h("a", { href: `#/jobs/${c.parent_job_id}`, id: "controller-job" }, `#${c.parent_job_id}`) : "–"],
         ["used as a source by", children.length ? h("span", { id: "controller-children" }, children.map((x, i) => [i ? ", " : "", controllerLink(x.id, x)])) : "–"],
         ["created", new Date(c.created_at).toLocaleString()],
       ])),
       h("section", { class: "panel", id: "controller-gains" }, h("h2", {}, "Compliance gains"),
+        note ? h("p", { class: "hint", id: "controller-gains-note" }, note) : null,
         table(["dim", { label: "K", class: "num" }, "unit"], DIMS.map((d) => h("tr", { "data-dim": d }, h("td", {}, d), h("td", { class: "num" }, fmt(c.gains[d])), h("td", { class: "muted" }, UNIT[d]))), { class: "compact" }))),
+    c.kind === "reconfigured" ? shipsPanel(ev, { etclGains: job && job.result && job.result.etcl && job.result.etcl.gains, id: "controller-ships-panel" }) : null,
     evaluationPanel(c, ev),
-    artefactPanel(c, job),
-  );
+    c.kind === "reconfigured" ? searchPanel(ev, job && job.result && job.result.schedule, { id: "controller-search" }) : null,
+    artefactPanel(c, job, ships),
+  ].filter(Boolean));
   return null;
 }
 
@@ -49,11 +70,11 @@ function evaluationPanel(c, ev) {
   return h("section", { class: "panel", id: "controller-evaluation" }, h("h2", {}, "Evaluation"), kv(known.length ? known : Object.entries(ev).filter(([, v]) => typeof v === "number").map(([k, v]) => [k, fmt(v)])));
 }
 
-function artefactPanel(c, job) {
+function artefactPanel(c, job, ships) {
   const art = job && job.result && job.result.artefact;
   const rows = [];
   if (c.bundle_digest) {
-    rows.push(h("tr", { "data-part": "bundle" }, h("td", {}, "bundle (zip: ONNX policy, manifest, ROS 2 parameters)"),
+    rows.push(h("tr", { "data-part": "bundle" }, h("td", {}, `bundle (zip: ${ships ? `${ships} as an ONNX graph` : "ONNX graph"}, manifest, ROS 2 parameters)`),
       h("td", { class: "num", "data-size": "bundle" }, art && art.sha256 === c.bundle_digest ? bytes(art.size_bytes) : "–"),
       h("td", {}, h("code", { class: "sha", "data-sha256": c.bundle_digest }, c.bundle_digest)), h("td", {}, downloadItem(c.id, "bundle", c.bundle_digest, null, false))));
   }
@@ -66,7 +87,7 @@ function artefactPanel(c, job) {
   }
   return h("section", { class: "panel", id: "controller-artefacts" }, h("h2", {}, "Bundle and networks"),
     rows.length
-      ? [h("p", { class: "hint" }, "Downloads are checked against their sha256 in the browser. Run a bundle without the service: ", h("code", {}, "refit artefact run controller.zip --episodes 10"), "."),
+      ? [h("p", { class: "hint" }, "Downloads are checked against their sha256 in the browser. Run a bundle without the service: ", h("code", {}, `refit artefact run controller-${c.id}-bundle.zip --episodes 10`), "."),
         h("div", { class: "scroll" }, table(["file", { label: "size", class: "num" }, "sha256", ""], rows, { id: "artefact-table" }))]
       : h("p", { class: "muted" }, "Gains only: no agent or bundle is stored for this controller."));
 }

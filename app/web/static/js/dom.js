@@ -73,3 +73,20 @@ export async function loadOrExplain(view, path, { title, what, id, list }) {
     return null;
   }
 }
+
+/**
+ * `child` in a box that scrolls sideways when it is wider than the page, with a visible cue (a shade on
+ * the right edge and a line of text) while there is more to the right.
+ */
+export function scrollBox(child, { id = null, cue = "More to the right: scroll sideways →" } = {}) {
+  const box = h("div", { class: "scroll cue", id }, child);
+  const line = h("p", { class: "hint scroll-cue", hidden: true, "data-cue-for": id || "" }, cue);
+  const update = () => {
+    const more = box.scrollWidth - box.clientWidth - box.scrollLeft > 2;
+    line.hidden = !more;
+    box.classList.toggle("has-more", more);
+  };
+  box.addEventListener("scroll", update);
+  new ResizeObserver(update).observe(box);
+  return h("div", { class: "scroll-wrap" }, box, line);
+}

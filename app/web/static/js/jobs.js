@@ -1,25 +1,28 @@
-// Jobs: the list with live progress (server-sent events), stage, return so far, cancel; a new job.
+// Jobs: the list with live progress (server-sent events), what each shipped, how long it took and how
+// long it has left; a new job with sources preselected for its target and a time estimate; cancel.
 import { api, ApiError, followJob, idempotencyKey, listAll, TERMINAL } from "./api.js";
-import { badge, fmt, h, notice, table } from "./dom.js";
+import { badge, fmt, h, notice, scrollBox } from "./dom.js";
+import { evaluations, shippedEvaluation, shippedLabel } from "./evaluation.js";
+import { jobDuration, seconds, stageRates, timeLeftText } from "./timing.js";
 
-/** The latest return of a job: the live figure while training, else the last of the curve. */
-export function returnSoFar(job) {
+/** The latest return of a job: the shipped controller's mean return once evaluated, else the live
+ *  figure of the last training episode; {value, what}. */
+export function jobReturn(job) {
   const r = job.result || {};
-  if (r.live && r.live.last_return !== undefined && r.live.last_return !== null) return r.live.last_return;
+  const shipped = shippedEvaluation(r.evaluation);
+  if (shipped && typeof shipped.mean_return === "number") return { value: shipped.mean_return, what: `mean return of what ships on ${shipped.starts} evaluation starts` };
+  if (r.live && typeof r.live.last_return === "number") return { value: r.live.last_return, what: "return of the last training episode (live)" };
   const returns = r.training && r.training.returns;
-  return returns && returns.length ? returns[returns.length - 1] : null;
-}
-
-export function eta(job) {
-  const s = job.result && job.result.live && job.result.live.eta_s;
-  if (s === undefined || s === null || TERMINAL.has(job.state)) return "–";
-  return s >= 90 ? `${Math.round(s / 60)} min` : `${Math.round(s)} s`;
+  if (returns && returns.length) return { value: returns[returns.length - 1], what: "return of the last training episode (not evaluated)" };
+  return { value: null, what: "" };
 }
 
 export function progressCell(job) {
   const pct = Math.round((job.progress || 0) * 100);
-  return h("span", {}, h("progress", { max: 100, value: pct }), ` ${pct}%`);
+  return h("span", { class: "nowrap" }, h("progress", { max: 100, value: pct }), ` ${pct}%`);
 }
+
+export const objectLink = (id, name) => h("a", { href: `#/objects/${id}`, "data-object-link": id }, name ? `${name} (#${id})` : `object #${id}`);
 
 const WORKERS_POLL_MS = 5000;
 
@@ -45,20 +48,25 @@ export async function renderJobs(view) {
   const stops = [];
   const rows = new Map();
   const tbody = h("tbody", {});
+  let rates = stageRates(jobs);
   const drawRow = (job) => {
-    const live = job.result && job.result.live;
+    const ret = jobReturn(job);
+    const ev = (job.result || {}).evaluation;
+    const e = evaluations(ev);
     const tr = h("tr", { "data-job-id": job.id, "data-state": job.state },
       h("td", {}, h("a", { href: `#/jobs/${job.id}` }, `#${job.id}`)),
-      h("td", { class: "nowrap" }, objName[job.target_object_id] || `#${job.target_object_id}`),
-      h("td", { class: "method" }, (job.params || {}).method || "wdpd"),
+      h("td", { class: "nowrap" }, objectLink(job.target_object_id, objName[job.target_object_id])),
+      h("td", { class: "method" }, METHODS[(job.params || {}).method || "wdpd"] || (job.params || {}).method),
       h("td", { class: "state" }, badge(job.state)),
       h("td", { class: "stage" }, job.stage || "–"),
       h("td", { class: "progress" }, progressCell(job)),
-      h("td", { class: "num episode" }, live && live.episodes ? `${live.episode}/${live.episodes}` : "–"),
-      h("td", { class: "num return" }, fmt(returnSoFar(job), 4)),
-      h("td", { class: "num eta" }, eta(job)),
+      h("td", { class: "ships", "data-champion": e.champion || "" }, e.champion ? shippedLabel(ev) : h("span", { class: "muted" }, job.state === "succeeded" ? "not recorded" : TERMINAL.has(job.state) ? "nothing" : "–")),
+      h("td", { class: "num return", title: ret.what }, fmt(ret.value, 4), ret.value !== null && !e.champion ? h("div", { class: "hint" }, "last episode") : null),
+      h("td", { class: "num duration" }, seconds(jobDuration(job))),
+      h("td", { class: "num eta" }, timeLeftText(job, rates)),
       h("td", { class: "message" }, job.error ? h("span", { class: "field-error" }, job.error) : (job.message || "")),
-      h("td", {}, TERMINAL.has(job.state) ? "" : cancelButton(job)));
+      h("td", { class: "nowrap" }, TERMINAL.has(job.state) ? "" : cancelButton(job)));
+    if (TERMINAL.has(job.state) && job.state === "succeeded") rates = stageRates([...jobs.filter((j) => j.id !== job.id), job]);
     const old = rows.get(job.id);
     if (old) old.replaceWith(tr); else tbody.prepend(tr);
     view.querySelector("#no-jobs")?.remove();  // the first job, submitted from this page
@@ -78,74 +86,165 @@ export async function renderJobs(view) {
   jobs.forEach(follow);
 
   const list = h("table", { id: "job-table" },
-    h("thead", {}, h("tr", {}, ["job", "target", "method", "state", "stage", "progress", "episode", "return so far", "time left", "message", ""].map((c) => h("th", {}, c)))),
+    h("thead", {}, h("tr", {}, [["job"], ["target"], ["method"], ["state"], ["stage"], ["progress"], ["ships", "the champion: the controller the bundle packages"],
+      ["return", "the shipped controller's mean return on the evaluation's starts (a penalty: higher is better); while training, the last episode's"],
+      ["duration"], ["time left", "every stage still to run, from the stage timings of earlier jobs"], ["message"], [""]]
+      .map(([c, title]) => h("th", { title: title || null }, c)))),
     tbody);
   view.replaceChildren(
     h("h1", {}, "Reconfiguration jobs"),
     panel,
     h("div", { class: "cols" },
-      h("div", { class: "panel" }, h("h2", {}, "New reconfiguration"), newJobForm(objects, controllers, objName, (job) => { drawRow(job); follow(job); })),
+      h("div", { class: "panel" }, h("h2", {}, "New reconfiguration"), newJobForm(objects, controllers, objName, () => rates, (job) => { drawRow(job); follow(job); })),
       h("div", { class: "panel" }, h("p", { class: "hint" }, h("a", { href: "#/compare", id: "compare-link" }, "Compare runs"), ": overlay the learning curves and the evaluations of several jobs."),
-        h("div", { class: "scroll" }, list),
+        scrollBox(list, { id: "job-table-scroll", cue: "More columns to the right (time left, message, cancel): scroll sideways →" }),
         jobs.length ? null : h("p", { class: "muted", id: "no-jobs" }, "No jobs yet: start one with the form (the target object and its sources must be registered first, e.g. with `refit seed load`)."))),
   );
   return () => stops.forEach((s) => s());
 }
 
+/** Cancel, after asking: the first click asks, "Yes, cancel" sends it, "Keep running" takes it back. */
 function cancelButton(job) {
-  const b = h("button", { type: "button", class: "secondary cancel", "data-cancel": job.id }, "Cancel");
-  b.addEventListener("click", async () => {
-    b.disabled = true;
-    try {
-      await api(`/api/v1/reconfigurations/${job.id}/cancel`, { method: "POST" });
-      b.textContent = "cancelling…";
-    } catch (e) {
-      b.disabled = false;
-      b.replaceWith(notice("error", e.message));
-    }
-  });
-  return b;
+  const slot = h("span", { class: "cancel-slot" });
+  const ask = () => {
+    const yes = h("button", { type: "button", class: "danger", "data-confirm-cancel": job.id }, "Yes, cancel");
+    const no = h("button", { type: "button", class: "secondary", "data-keep": job.id }, "Keep running");
+    yes.addEventListener("click", async () => {
+      yes.disabled = no.disabled = true;
+      try {
+        await api(`/api/v1/reconfigurations/${job.id}/cancel`, { method: "POST" });
+        slot.replaceChildren(h("span", { class: "muted" }, "cancelling…"));
+      } catch (e) {
+        slot.replaceChildren(notice("error", e.message));
+      }
+    });
+    no.addEventListener("click", idle);
+    slot.replaceChildren(h("span", { class: "confirm" }, `Cancel job #${job.id}? Its finished stages are kept. `, yes, " ", no));
+  };
+  const idle = () => {
+    const b = h("button", { type: "button", class: "secondary cancel", "data-cancel": job.id }, "Cancel");
+    b.addEventListener("click", ask);
+    slot.replaceChildren(b);
+  };
+  idle();
+  return slot;
 }
 
-export const METHODS = { wdpd: "WDPD (paper)", equal: "equal weights", most: "most similar source", least: "least similar source", direct: "direct training" };
+/** The paper's group of an object from its name ("A5-pentagon" -> "A"), or null. */
+export const groupOf = (name) => { const m = /^([A-Za-z]+)\d/.exec(name || ""); return m ? m[1].toUpperCase() : null; };
 
-function newJobForm(objects, sources, objName, onCreated) {
+function featureDistance(a, b) {
+  const fa = a.features || {}, fb = b.features || {};
+  const sa = fa.shape_scale || {}, sb = fb.shape_scale || {};
+  const terms = ["x", "y", "z", "alpha", "beta"].filter((d) => sa[d] > 0 && sb[d] > 0).map((d) => Math.log(sa[d] / sb[d]) ** 2);
+  if (fa.R_hat_mm > 0 && fb.R_hat_mm > 0) terms.push(Math.log(fa.R_hat_mm / fb.R_hat_mm) ** 2);
+  return terms.length ? Math.sqrt(terms.reduce((x, y) => x + y, 0)) : Infinity;
+}
+
+/** The sources to tick for a target: those on objects of the target's group (the paper transfers within
+ *  a group), else the 4 whose objects are nearest in shape scales and R_hat. {ids, rule}. */
+export function preselect(target, sources, objects) {
+  const byId = Object.fromEntries(objects.map((o) => [o.id, o]));
+  const others = sources.filter((c) => c.object_id !== target.id);
+  const g = groupOf(target.name);
+  const same = g ? others.filter((c) => groupOf((byId[c.object_id] || {}).name) === g) : [];
+  if (same.length) return { ids: same.map((c) => c.id), rule: `the ${same.length} sources on group ${g}'s other objects (the group is the letter before the digit in the name; the paper transfers within a group)` };
+  const near = [...others].sort((a, b) => featureDistance(target, byId[a.object_id] || {}) - featureDistance(target, byId[b.object_id] || {})).slice(0, 4);
+  return { ids: near.map((c) => c.id), rule: `the ${near.length} sources whose objects are nearest the target in shape scales and R_hat (no group in the name)` };
+}
+
+/** Below this many similarity starts the bootstrap intervals are degenerate (zero width, weights of 0
+ *  or 1); below the warning level they are wide. */
+export const SIMILARITY_MIN = 4;
+const SIMILARITY_WARN = 8;
+
+export const METHODS = { wdpd: "WDPD (paper)", equal: "equal weights", most: "most similar source", least: "least similar source", direct: "direct training",
+  schedule: "gain-schedule search alone" };
+
+/** Form defaults: the demo's budget (app/demo.py: 120 episodes, 480 schedule episodes), a shorter evaluation. */
+const DEFAULTS = { episodes: 120, eval_starts: 50, similarity_samples: 16, schedule_episodes: 480, scan_starts: 16 };
+
+function newJobForm(objects, sources, objName, rates, onCreated) {
   const target = h("select", { id: "job-target", name: "target_object_id" }, objects.map((o, i) => h("option", { value: o.id, selected: i === objects.length - 1 }, `${o.name} (#${o.id})`)));
   const sourceBoxes = sources.map((c) => h("label", { class: "check" },
-    h("input", { type: "checkbox", name: "source", value: c.id, checked: true }), ` #${c.id} ${c.name || ""} (${objName[c.object_id] || c.object_id})`));
-  const episodes = h("input", { id: "job-episodes", name: "episodes", type: "number", value: 200, min: 1, step: 1 });
-  const seed = h("input", { id: "job-seed", name: "seed", type: "number", value: 0, min: 0, step: 1 });
+    h("input", { type: "checkbox", name: "source", value: c.id }), ` #${c.id} ${c.name || ""} (${objName[c.object_id] || c.object_id})`));
+  const rule = h("p", { class: "hint", id: "job-sources-rule" });
+  const number = (id, name, value, min, max, title) => h("input", { id, name, type: "number", value, min, max, step: 1, title });
+  const episodes = number("job-episodes", "episodes", DEFAULTS.episodes, 1, 100000, "training episodes of the learner (transfer)");
+  const seed = number("job-seed", "seed", 0, 0);
   const law = h("select", { id: "job-law", name: "law" }, ["theorem", "paper"].map((l) => h("option", { value: l }, l)));
   const method = h("select", { id: "job-method", name: "method" }, Object.entries(METHODS).map(([m, label]) => h("option", { value: m }, label)));
-  const evalStarts = h("input", { id: "job-eval-starts", name: "eval_starts", type: "number", value: 100, min: 1, step: 1 });
-  const simStarts = h("input", { id: "job-similarity-samples", name: "similarity_samples", type: "number", value: 16, min: 1, max: 256, step: 1,
-    title: "Algorithm 1's start states in contact (wdpd, most, least); more starts narrow the weights' intervals and cost about 1.7 s each per source" });
+  const evalStarts = number("job-eval-starts", "eval_starts", DEFAULTS.eval_starts, 1, 1000, "seeded starts on which every controller is evaluated and the champion chosen");
+  const simStarts = number("job-similarity-samples", "similarity_samples", DEFAULTS.similarity_samples, SIMILARITY_MIN, 256,
+    "Algorithm 1's start states in contact (wdpd, most, least); more starts narrow the weights' intervals and cost about 1.7 s each per source");
+  const schedEpisodes = number("job-schedule-episodes", "schedule_episodes", DEFAULTS.schedule_episodes, 0, 20000, "episodes of the gain-schedule search (CMA-ES); 0: no search");
+  const scanStarts = number("job-scan-starts", "scan_starts", DEFAULTS.scan_starts, 1, 256, "seeded starts per scale of the best-constant scan");
+  const simWarn = h("p", { class: "field-error", id: "job-similarity-warning", role: "status" });
   const direct = h("input", { type: "checkbox", id: "job-direct", name: "with_direct_baseline" });
+  const budget = h("p", { class: "hint", id: "job-budget" });
   const out = h("div", { id: "job-form-result" });
-  const form = h("form", { class: "job", id: "job-form" },
+  const cell = (id, label, input) => h("div", {}, h("label", { for: id }, label), input);
+  // novalidate: the checks below and the API's answer say why a value is refused, next to the form
+  const form = h("form", { class: "job", id: "job-form", novalidate: true },
     h("label", { for: "job-target" }, "Target object"), target,
-    h("label", {}, "Source controllers"), h("div", { class: "sources" }, sourceBoxes.length ? sourceBoxes.map((b) => h("div", {}, b)) : h("span", { class: "muted" }, "none registered")),
-    h("div", { class: "row" },
-      h("div", {}, h("label", { for: "job-episodes" }, "Episodes"), episodes),
-      h("div", {}, h("label", { for: "job-seed" }, "Seed"), seed),
-      h("div", {}, h("label", { for: "job-law" }, "ETCL law"), law)),
-    h("div", { class: "row" },
-      h("div", {}, h("label", { for: "job-method" }, "Method"), method),
-      h("div", {}, h("label", { for: "job-eval-starts" }, "Evaluation starts"), evalStarts),
-      h("div", {}, h("label", { for: "job-similarity-samples" }, "Similarity starts"), simStarts)),
+    h("label", {}, "Source controllers"), rule,
+    h("div", { class: "sources" }, sourceBoxes.length ? sourceBoxes.map((b) => h("div", {}, b)) : h("span", { class: "muted" }, "none registered")),
+    cell("job-method", "Method", method),
+    h("div", { class: "row" }, cell("job-episodes", "Episodes", episodes), cell("job-seed", "Seed", seed), cell("job-law", "ETCL law", law)),
+    h("div", { class: "row" }, cell("job-eval-starts", "Evaluation starts", evalStarts), cell("job-similarity-samples", "Similarity starts", simStarts)),
+    simWarn,
+    h("div", { class: "row" }, cell("job-schedule-episodes", "Schedule episodes", schedEpisodes), cell("job-scan-starts", "Scan starts", scanStarts)),
     h("label", { class: "check" }, direct, " also train directly on the target (the learning curve's baseline; doubles the training time)"),
-    out, h("p", {}, h("button", { type: "submit", id: "job-submit" }, "Start")));
+    budget, out, h("p", {}, h("button", { type: "submit", id: "job-submit" }, "Start")));
+  const objectsById = Object.fromEntries(objects.map((o) => [o.id, o]));
+  const preselectSources = () => {
+    const t = objectsById[Number(target.value)];
+    if (!t) return;
+    const pick = preselect(t, sources, objects);
+    form.querySelectorAll("input[name=source]").forEach((b) => { b.checked = pick.ids.includes(Number(b.value)); });
+    rule.textContent = `Preselected: ${pick.rule}. Change the ticks as you like.`;
+  };
+  const body = () => {
+    const ids = [...form.querySelectorAll("input[name=source]:checked")].map((i) => Number(i.value));
+    const b = { target_object_id: Number(target.value), episodes: Number(episodes.value), seed: Number(seed.value), law: law.value, method: method.value,
+      eval_starts: Number(evalStarts.value), similarity_samples: Number(simStarts.value), schedule_episodes: Number(schedEpisodes.value), scan_starts: Number(scanStarts.value) };
+    if (direct.checked) b.with_direct_baseline = true;
+    if (ids.length) b.source_controller_ids = ids;
+    return b;
+  };
+  /** The reason the similarity starts are refused (null: accepted); a warning is shown below the warning level. */
+  const checkSimilarity = () => {
+    const n = Number(simStarts.value);
+    const used = ["wdpd", "most", "least"].includes(method.value);
+    simWarn.textContent = "";
+    if (!used) return null;
+    if (!(n >= SIMILARITY_MIN)) {
+      const reason = `At least ${SIMILARITY_MIN} similarity starts: with fewer, the bootstrap intervals have zero width and the weights fall to 0 or 1.`;
+      simWarn.textContent = reason;
+      return reason;
+    }
+    if (n < SIMILARITY_WARN) simWarn.textContent = `${n} starts give wide intervals on the weights (they narrow as 1/√starts); ${SIMILARITY_WARN} or more are advised.`;
+    return null;
+  };
+  const estimate = () => {
+    const b = body();
+    const text = timeLeftText({ state: "queued", params: { ...b, source_controller_ids: b.source_controller_ids || sources.map((c) => c.id) }, result: {} }, rates());
+    budget.textContent = `Estimated run time: ${text}, from the stage timings of earlier jobs on this server (the demo's job takes about 2.5 min).`;
+  };
+  target.addEventListener("change", () => { preselectSources(); estimate(); });
+  form.addEventListener("input", () => { checkSimilarity(); estimate(); });
+  form.addEventListener("change", () => { checkSimilarity(); estimate(); });
+  preselectSources();
+  estimate();
   // an error answer is about the values that were sent: it goes once any of them changes
   form.addEventListener("input", () => { if (out.querySelector(".notice.error")) out.replaceChildren(); });
   form.addEventListener("submit", async (ev) => {
     ev.preventDefault();
-    const ids = [...form.querySelectorAll("input[name=source]:checked")].map((i) => Number(i.value));
-    const body = { target_object_id: Number(target.value), episodes: Number(episodes.value), seed: Number(seed.value), law: law.value, method: method.value, eval_starts: Number(evalStarts.value), similarity_samples: Number(simStarts.value) };
-    if (direct.checked) body.with_direct_baseline = true;
-    if (ids.length) body.source_controller_ids = ids;
+    const refused = checkSimilarity();
+    if (refused) { out.replaceChildren(notice("error", `similarity_samples: ${refused}`)); return; }
     try {
-      const job = await api("/api/v1/reconfigurations", { method: "POST", body, headers: { "Idempotency-Key": idempotencyKey() } });
-      out.replaceChildren(notice("ok", `Queued job #${job.id}.`));
+      const job = await api("/api/v1/reconfigurations", { method: "POST", body: body(), headers: { "Idempotency-Key": idempotencyKey() } });
+      out.replaceChildren(h("div", { class: "notice ok", role: "status" }, "Queued ", h("a", { href: `#/jobs/${job.id}`, id: "job-queued-link", "data-job-id": job.id }, `job #${job.id}`), "."));
       onCreated(job);
     } catch (e) {
       const detail = e instanceof ApiError && e.errors.length ? e.errors.map((x) => `${x.field}: ${x.reason}`).join("; ") : e.message;
