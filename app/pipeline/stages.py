@@ -179,13 +179,16 @@ def combine_similarity(job: JobView) -> dict:
 def _episode_callback(ctx: PipelineContext, job_id: int, stage: str) -> Callable:
     t0 = time.monotonic()
     first: list[int] = []
+    returns: list[float] = []  # kept in `live`, so that a cancelled or failed job still shows its curve
 
     def on_episode(episode: int, n_episodes: int, episode_return: float, info: dict) -> bool:
         if not first:
             first.append(episode - 1)
         done_here = episode - first[0]
+        returns.append(float(episode_return))
         eta = (time.monotonic() - t0) / max(done_here, 1) * (n_episodes - episode)
-        live = {"episode": episode, "episodes": n_episodes, "last_return": float(episode_return), "eta_s": float(eta)}
+        live = {"episode": episode, "episodes": n_episodes, "last_return": float(episode_return), "eta_s": float(eta),
+                "stage": stage, "first_episode": first[0] + 1, "returns": returns}
         jobs.update_result(ctx.db, job_id, lambda r: r.__setitem__("live", live))
         jobs.heartbeat(ctx.db, job_id, ctx.owner, ctx.lease_s, stage=stage,
                        progress=progress(stage, episode / n_episodes),
