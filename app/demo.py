@@ -39,7 +39,7 @@ EPISODES = int(os.environ.get("REFIT_DEMO_EPISODES", "120"))
 SERVE_PORT = int(os.environ.get("REFIT_DEMO_PORT", "8000"))
 EVAL_STARTS = int(os.environ.get("REFIT_DEMO_EVAL_STARTS", "100"))
 #: the gain-schedule search's budget and the constant scan's starts (step 14; the API's defaults)
-SCHEDULE_EPISODES = int(os.environ.get("REFIT_DEMO_SCHEDULE_EPISODES", "480"))
+SCHEDULE_EPISODES = int(os.environ.get("REFIT_DEMO_SCHEDULE_EPISODES", "960"))
 SCAN_STARTS = int(os.environ.get("REFIT_DEMO_SCAN_STARTS", "16"))
 console = Console(width=None if sys.stdout.isatty() else 120)
 

@@ -51,6 +51,9 @@ class ObjectOut(BaseModel):
     name: str
     geometry: AssemblyObject
     features: Features
+    cad_import: dict[str, Any] | None = Field(
+        None, description="For an object read from a CAD file: the import report (format, file, axis, extent, kind, ...); else null."
+    )
     created_at: dt.datetime
 
 
@@ -169,7 +172,7 @@ class ReconfigurationCreate(BaseModel):
         16, ge=1, le=256, description="Start states (in contact) of Algorithm 1 per source: its cost grows linearly "
         "with them, its bootstrap intervals narrow as 1/sqrt of them.")
     schedule_episodes: int = Field(
-        480, ge=0, le=20_000, description="Episodes of the gain-schedule search (CMA-ES) that runs beside the "
+        960, ge=0, le=20_000, description="Episodes of the gain-schedule search (CMA-ES) that runs beside the "
         "learner (step 14); 0: no search (the paper's stages alone). The constant scan's 144 episodes come on top.")
     scan_starts: int = Field(
         16, ge=1, le=256, description="Seeded starts per scale of the constant scan (x1/8 to x2 of the ETCL gains), "

@@ -1,6 +1,6 @@
 """`refit schedule`: search a bounded gain schedule for an object, and evaluate one (step 14).
 
-    refit schedule search OBJECT.json --episodes 480 --seed 0 --out DIR
+    refit schedule search OBJECT.json --episodes 960 --seed 0 --out DIR
     refit schedule evaluate OBJECT.json DIR/schedule.json --starts 100
 
 `search` writes DIR/search.json (the constant scan, every generation, the schedule) and
@@ -54,7 +54,7 @@ def read_schedule(path: Path):
 @schedule_app.command("search")
 def search_cmd(
     obj: Annotated[Path, typer.Argument(help="Object JSON (the geometry contract).")],
-    episodes: Annotated[int, typer.Option(min=0, max=20_000, help="Search budget in episodes (the scan's come on top).")] = 480,
+    episodes: Annotated[int, typer.Option(min=0, max=20_000, help="Search budget in episodes (the scan's come on top).")] = 960,
     seed: Annotated[int, typer.Option(min=0, help="Seeds CMA-ES and the search's starts.")] = 0,
     scan_starts: Annotated[int, typer.Option(min=1, max=256, help="Starts per scale of the constant scan.")] = 16,
     processes: Annotated[int, typer.Option(min=0, max=64, help="Processes for the episodes (0: the cores, at most 4).")] = 0,

@@ -1,7 +1,7 @@
 """Episodic search of a bounded gain schedule (step 14): a constant scan, then CMA-ES.
 
     scan = constant_scan(run, ScanConfig())           # best constant scale and the stable limit
-    res = search_schedule(run, scan, ScheduleSearchConfig(episodes=480, seed=0))
+    res = search_schedule(run, ScheduleSearchConfig(episodes=960, seed=0), scan=scan)
     res.schedule                                       # a GainSchedule inside the stable bounds
 
 1. The constant scan (also the job's "best constant"): scales of the ETCL gains on a geometric grid
@@ -85,7 +85,7 @@ class ScanConfig:
 class ScheduleSearchConfig:
     """CMA-ES over the schedule's parameters (module docstring)."""
 
-    episodes: int = 480
+    episodes: int = 960
     """Search budget in episodes (the constant scan's are counted apart, in `ScanConfig`)."""
     population: int = 8
     """Candidates per generation (CMA-ES's lambda)."""

@@ -40,8 +40,9 @@ SPANS = {
 #: how a controller's name says what shipped
 SHIPPED_LABEL = {"policy": "learned policy", "schedule": "gain schedule", "best_constant": "best constant gains",
                  "constant_etcl": "ETCL gains"}
-#: the search budget a job gets when it names none (docs/results.md, "Step 14": the budget curve)
-DEFAULT_SCHEDULE_EPISODES = 480
+#: the search budget a job gets when it names none (docs/results.md, "Step 14": the budget curve's rule, fixed
+#: before the run, picks the smallest budget within 1 point of the largest's median gain: 960)
+DEFAULT_SCHEDULE_EPISODES = 960
 NEEDS_SIMILARITY = ("wdpd", "most", "least")
 TEST_TRACE_POINTS = 400
 

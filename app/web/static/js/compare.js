@@ -7,6 +7,7 @@ import { badge, fmt, h, notice, percent, scrollBox, withUnit } from "./dom.js";
 import { PALETTE, plot, returnCurves } from "./charts.js";
 import { duration, evaluations, NOT_RECORDED, shippedEvaluation, shippedLabel } from "./evaluation.js";
 import { METHODS, objectLink } from "./jobs.js";
+import { namesakes, objectName } from "./objects.js";
 import { jobDuration, seconds } from "./timing.js";
 
 const nr = () => h("span", { class: "muted" }, NOT_RECORDED);
@@ -24,7 +25,7 @@ const ROWS = [
   ["law", "ETCL law", (j) => param(j, "law") || "theorem"],
   ["eval_starts", "evaluation starts", (j) => fmt(param(j, "eval_starts") ?? 100)],
   ["similarity_samples", "similarity starts", (j) => (usesSimilarity(j) ? fmt(param(j, "similarity_samples") ?? 16) : "–")],
-  ["schedule_episodes", "schedule episodes", (j) => fmt(param(j, "schedule_episodes") ?? 480)],
+  ["schedule_episodes", "schedule episodes", (j) => fmt(param(j, "schedule_episodes") ?? 960)],
   ["scan_starts", "scan starts", (j) => fmt(param(j, "scan_starts") ?? 16)],
   ["direct", "direct baseline", (j) => (param(j, "with_direct_baseline") ? "yes" : "no")],
   ["state", "state", (j) => badge(j.state)],
@@ -54,7 +55,7 @@ export function differences(jobs, ctx) {
   return COMPARABLE.map(([key, get, what]) => {
     const values = [...new Set(jobs.map(get).filter((v) => v !== null && v !== undefined))];
     if (values.length < 2) return null;
-    const per = jobs.map((j) => `#${j.id}: ${key === "target" ? ctx.objName[get(j)] || `object #${get(j)}` : get(j)}`).join(", ");
+    const per = jobs.map((j) => `#${j.id}: ${key === "target" ? ctx.objLabel[get(j)] || `object #${get(j)}` : get(j)}`).join(", ");
     return h("div", { class: "notice warn", "data-differs": key, role: "status" },
       `These jobs differ in their ${what} (${per}): their numbers are not measured on the same footing.`);
   }).filter(Boolean);
@@ -66,7 +67,9 @@ export function parseIds(text) {
 
 export async function renderCompare(view, idsText) {
   const [jobs, objects] = await Promise.all([listAll("/api/v1/reconfigurations"), listAll("/api/v1/objects")]);
-  const ctx = { objName: Object.fromEntries(objects.map((o) => [o.id, o.name])) };
+  const same = namesakes(objects);
+  // objName for links (they add the id), objLabel for plain text (the id only where a name is shared)
+  const ctx = { objName: Object.fromEntries(objects.map((o) => [o.id, o.name])), objLabel: Object.fromEntries(objects.map((o) => [o.id, objectName(o, same)])) };
   const byId = new Map(jobs.map((j) => [j.id, j]));
   const selected = new Set(parseIds(idsText));
   const unknown = [...selected].filter((id) => !byId.has(id));
@@ -87,7 +90,7 @@ export async function renderCompare(view, idsText) {
     box.addEventListener("change", () => { if (box.checked) selected.add(j.id); else selected.delete(j.id); draw(); });
     const p = j.params || {};
     const ships = shippedLabel((j.result || {}).evaluation);
-    return h("label", { class: "check" }, box, ` #${j.id} ${ctx.objName[j.target_object_id] || `object #${j.target_object_id}`} · ${p.method || "wdpd"} · seed ${p.seed ?? "–"} · ${p.episodes ?? "–"} ep.${ships ? ` · ships ${ships}` : ""} `, badge(j.state));
+    return h("label", { class: "check" }, box, ` #${j.id} ${ctx.objLabel[j.target_object_id] || `object #${j.target_object_id}`} · ${p.method || "wdpd"} · seed ${p.seed ?? "–"} · ${p.episodes ?? "–"} ep.${ships ? ` · ships ${ships}` : ""} `, badge(j.state));
   }));
   view.replaceChildren(...[
     h("h1", {}, "Compare reconfigurations"),

@@ -7,6 +7,7 @@ import { badge, fmt, h, kv, loadOrExplain, notice, percent, table } from "./dom.
 import { etclChart, HEATMAP_MODES, loadPlotly, plot, returnCurves, similarityHeatmap, tcpTrajectory, testingView } from "./charts.js";
 import { championLine, evaluations, evaluationTable, searchPanel, shippedLabel, shipsPanel } from "./evaluation.js";
 import { jobReturn, METHODS, objectLink, progressCell } from "./jobs.js";
+import { namesakes, objectName } from "./objects.js";
 import { jobDuration, seconds, stageRates, stagesOf, timeLeftText } from "./timing.js";
 
 const DIMS = ["x", "y", "z", "alpha", "beta", "gamma"];
@@ -20,7 +21,9 @@ async function names(job) {
     job.target_object_id ? get(`/api/v1/objects/${job.target_object_id}`) : null,
     ...(p.source_controller_ids || []).map((id) => get(`/api/v1/controllers/${id}`)),
   ]);
-  return { target, sources: Object.fromEntries(sources.filter(Boolean).map((c) => [c.id, c])) };
+  // the target's namesakes: where another object has its name, the title shows the id beside it
+  const same = target ? namesakes(await listAll("/api/v1/objects", { name: target.name }).catch(() => [target])) : new Map();
+  return { target, targetName: target ? objectName(target, same) : null, sources: Object.fromEntries(sources.filter(Boolean).map((c) => [c.id, c])) };
 }
 
 export async function renderJob(view, id) {
@@ -53,9 +56,9 @@ export async function renderJob(view, id) {
 
 function drawTitle(el, j, refs) {
   const p = j.params || {};
-  const target = refs.target ? refs.target.name : `object #${j.target_object_id}`;
+  const target = refs.targetName || `object #${j.target_object_id}`;
   const ships = shippedLabel((j.result || {}).evaluation);
-  el.replaceChildren(`Reconfiguration #${j.id}: `, h("span", { class: "method" }, METHODS[p.method] || p.method || "wdpd"), " → ", h("span", { class: "target" }, target),
+  el.replaceChildren(`Reconfiguration #${j.id}: `, h("span", { class: "method" }, METHODS[p.method] || p.method || "wdpd"), " → ", h("a", { class: "target", href: `#/objects/${j.target_object_id}` }, target),
     ...(ships ? [" · ships ", h("span", { class: "ships-label", id: "job-title-ships" }, ships)] : []));
 }
 
@@ -75,7 +78,7 @@ export function settingsRows(p) {
     ["ETCL law", p.law || "theorem (default)"],
     ["evaluation starts", dflt(p.eval_starts, 100)],
     ["similarity starts", ["wdpd", "most", "least"].includes(p.method || "wdpd") ? dflt(p.similarity_samples, 16) : h("span", { class: "muted" }, "– (no similarity stage)")],
-    ["schedule episodes · scan starts", `${dflt(p.schedule_episodes, 480)} · ${dflt(p.scan_starts, 16)}`],
+    ["schedule episodes · scan starts", `${dflt(p.schedule_episodes, 960)} · ${dflt(p.scan_starts, 16)}`],
     ["direct-training baseline", p.with_direct_baseline ? "yes" : "no"],
   ];
 }

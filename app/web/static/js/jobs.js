@@ -3,6 +3,7 @@
 import { api, ApiError, followJob, idempotencyKey, listAll, TERMINAL } from "./api.js";
 import { badge, fmt, h, notice, scrollBox } from "./dom.js";
 import { evaluations, shippedEvaluation, shippedLabel } from "./evaluation.js";
+import { namesakes, objectName } from "./objects.js";
 import { jobDuration, seconds, stageRates, timeLeftText } from "./timing.js";
 
 /** The latest return of a job: the shipped controller's mean return once evaluated, else the live
@@ -95,7 +96,7 @@ export async function renderJobs(view) {
     h("h1", {}, "Reconfiguration jobs"),
     panel,
     h("div", { class: "cols" },
-      h("div", { class: "panel" }, h("h2", {}, "New reconfiguration"), newJobForm(objects, controllers, objName, () => rates, (job) => { drawRow(job); follow(job); })),
+      h("div", { class: "panel" }, h("h2", {}, "New reconfiguration"), newJobForm(objects, controllers, () => rates, (job) => { drawRow(job); follow(job); })),
       h("div", { class: "panel" }, h("p", { class: "hint" }, h("a", { href: "#/compare", id: "compare-link" }, "Compare runs"), ": overlay the learning curves and the evaluations of several jobs."),
         scrollBox(list, { id: "job-table-scroll", cue: "More columns to the right (time left, message, cancel): scroll sideways →" }),
         jobs.length ? null : h("p", { class: "muted", id: "no-jobs" }, "No jobs yet: start one with the form (the target object and its sources must be registered first, e.g. with `refit seed load`)."))),
@@ -161,13 +162,15 @@ const SIMILARITY_WARN = 8;
 export const METHODS = { wdpd: "WDPD (paper)", equal: "equal weights", most: "most similar source", least: "least similar source", direct: "direct training",
   schedule: "gain-schedule search alone" };
 
-/** Form defaults: the demo's budget (app/demo.py: 120 episodes, 480 schedule episodes), a shorter evaluation. */
-const DEFAULTS = { episodes: 120, eval_starts: 50, similarity_samples: 16, schedule_episodes: 480, scan_starts: 16 };
+/** Form defaults: the demo's budget (app/demo.py: 120 episodes, 960 schedule episodes), a shorter evaluation. */
+const DEFAULTS = { episodes: 120, eval_starts: 50, similarity_samples: 16, schedule_episodes: 960, scan_starts: 16 };
 
-function newJobForm(objects, sources, objName, rates, onCreated) {
+function newJobForm(objects, sources, rates, onCreated) {
   const target = h("select", { id: "job-target", name: "target_object_id" }, objects.map((o, i) => h("option", { value: o.id, selected: i === objects.length - 1 }, `${o.name} (#${o.id})`)));
+  const same = namesakes(objects);
+  const objectsById = Object.fromEntries(objects.map((o) => [o.id, o]));
   const sourceBoxes = sources.map((c) => h("label", { class: "check" },
-    h("input", { type: "checkbox", name: "source", value: c.id }), ` #${c.id} ${c.name || ""} (${objName[c.object_id] || c.object_id})`));
+    h("input", { type: "checkbox", name: "source", value: c.id }), ` #${c.id} ${c.name || ""} (${objectsById[c.object_id] ? objectName(objectsById[c.object_id], same) : `object #${c.object_id}`})`));
   const rule = h("p", { class: "hint", id: "job-sources-rule" });
   const number = (id, name, value, min, max, title) => h("input", { id, name, type: "number", value, min, max, step: 1, title });
   const episodes = number("job-episodes", "episodes", DEFAULTS.episodes, 1, 100000, "training episodes of the learner (transfer)");
@@ -196,7 +199,6 @@ function newJobForm(objects, sources, objName, rates, onCreated) {
     h("div", { class: "row" }, cell("job-schedule-episodes", "Schedule episodes", schedEpisodes), cell("job-scan-starts", "Scan starts", scanStarts)),
     h("label", { class: "check" }, direct, " also train directly on the target (the learning curve's baseline; doubles the training time)"),
     budget, out, h("p", {}, h("button", { type: "submit", id: "job-submit" }, "Start")));
-  const objectsById = Object.fromEntries(objects.map((o) => [o.id, o]));
   const preselectSources = () => {
     const t = objectsById[Number(target.value)];
     if (!t) return;

@@ -21,7 +21,7 @@ function units(stage, p) {
   switch (stage) {
     case "similarity": return sources * (p.similarity_samples ?? 16);
     case "transfer": case "baseline": case "train": return p.episodes ?? 200;
-    case "schedule": return (p.schedule_episodes ?? 480) + 9 * (p.scan_starts ?? 16);  // the scan: 9 scales
+    case "schedule": return (p.schedule_episodes ?? 960) + 9 * (p.scan_starts ?? 16);  // the scan: 9 scales
     case "evaluate": return p.eval_starts ?? 100;
     default: return 1;
   }

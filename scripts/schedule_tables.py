@@ -1,0 +1,51 @@
+"""Print step 14's tables (docs/results.md) from the JSON that `scripts/schedule_experiments.py` writes.
+
+    python scripts/schedule_tables.py
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from statistics import median
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+
+
+def objects_table() -> None:
+    rows = []
+    for name in ("schedule_objects.json", "schedule_objects_2.json"):
+        path = RESULTS / name
+        if path.is_file():
+            rows += json.loads(path.read_text())["objects"]
+    seen, unique = set(), []
+    for r in rows:
+        if r["object"] not in seen:
+            seen.add(r["object"])
+            unique.append(r)
+    print("| object | best constant (limit) | best constant return | schedule return | gain | better on | success | peak N (constant -> schedule) | search s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in unique:
+        c, s, d = r["best_constant"], r["schedule"], r["schedule_vs_best_constant"]
+        print(f"| {r['object']} | x{r['scan']['best_scale']:.3g} (x{r['scan']['stable_limit']:.3g}) | {c['mean_return']:.2f} | "
+              f"{s['mean_return']:.2f} | {100 * d['relative']:+.1f} % [{d['interval_90'][0]:+.2f}, {d['interval_90'][1]:+.2f}] | "
+              f"{d['fraction_better']:.0%} | {c['success_rate']:.0%} -> {s['success_rate']:.0%} | "
+              f"{c['peak_force_n']:.2f} -> {s['peak_force_n']:.2f} | {r['search_wall_s']:.0f} |")
+
+
+def budget_table() -> None:
+    path = RESULTS / "schedule_budget.json"
+    if not path.is_file():
+        return
+    d = json.loads(path.read_text())
+    print(f"\n{d['target']}: best constant {d['best_constant']['mean_return']:.2f} on {d['eval_starts']} held-out starts\n")
+    print("| search episodes | " + " | ".join(f"seed {r['seed']}" for r in d["runs"]) + " | median gain |")
+    print("|---|" + "---|" * (len(d["runs"]) + 1))
+    for i, b in enumerate(d["budgets"]):
+        gains = [100 * r["points"][i]["vs_best_constant"]["relative"] for r in d["runs"]]
+        print(f"| {b} | " + " | ".join(f"{g:+.1f} %" for g in gains) + f" | {median(gains):+.1f} % |")
+
+
+if __name__ == "__main__":
+    objects_table()
+    budget_table()
