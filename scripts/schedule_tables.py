@@ -12,9 +12,9 @@ from statistics import median
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
 
-def objects_table() -> None:
+def objects_table(names: tuple[str, ...]) -> None:
     rows = []
-    for name in ("schedule_objects.json", "schedule_objects_2.json"):
+    for name in names:
         path = RESULTS / name
         if path.is_file():
             rows += json.loads(path.read_text())["objects"]
@@ -47,5 +47,8 @@ def budget_table() -> None:
 
 
 if __name__ == "__main__":
-    objects_table()
+    print("480 search episodes (seed 0):\n")
+    objects_table(("schedule_objects.json", "schedule_objects_2.json"))
+    print("\n960 search episodes, the default (seed 0), where 480 gave less than 10 %:\n")
+    objects_table(("schedule_objects_960.json",))
     budget_table()
