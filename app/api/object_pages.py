@@ -22,13 +22,13 @@ O = AssemblyObjectRow
 
 
 def objects_page(session: Session, name: str | None, limit: int, cursor: str | None) -> Response:
-    stmt = select(O.id.label("id"), O.name, cast(O.geometry, Text), cast(O.features, Text), O.created_at)
+    stmt = select(O.id.label("id"), O.name, cast(O.geometry, Text), cast(O.features, Text), cast(O.cad_import, Text), O.created_at)
     if name is not None:
         stmt = stmt.where(O.name == name)
     rows, nxt = paginate(session, stmt, O.id, limit, cursor, scalars=False)
     items = ",".join(
         f'{{"id":{oid},"name":{json.dumps(oname)},"geometry":{geometry},"features":{features},'
-        f'"created_at":"{created.isoformat()}"}}'
-        for oid, oname, geometry, features, created in rows
+        f'"cad_import":{cad_import or "null"},"created_at":"{created.isoformat()}"}}'
+        for oid, oname, geometry, features, cad_import, created in rows
     )
     return Response(f'{{"items":[{items}],"next_cursor":{json.dumps(nxt)}}}', media_type="application/json")

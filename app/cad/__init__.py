@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import PurePath
-from typing import Any
+from typing import Any, Literal
 
 from app.control.geometry import FieldError, GeometryError, parse_assembly_object
 
@@ -47,6 +47,13 @@ class ImportOptions:
     axis: str | None = None  # None or "auto": found; "x", "y", "z" or "ax,ay,az": given
     depth_mm: float | None = None  # required for outlines; for meshes it overrides the extent
     clearance_mm: float | None = None
+    #: who asked, so that a refusal names the option as that front end spells it (`option_name`)
+    front_end: Literal["cli", "api"] = "cli"
+
+
+def option_name(option: str, front_end: Literal["cli", "api"]) -> str:
+    """How a refusal names an import option: the CLI's flag (--axis) or the API's form field (`axis`)."""
+    return f"--{option.replace('_', '-')}" if front_end == "cli" else f"`{option}`"
 
 
 @dataclass
@@ -89,7 +96,7 @@ def import_cad(data: bytes, filename: str, options: ImportOptions = ImportOption
     else:
         from app.cad.mesh import section_from_mesh
 
-        section, report = section_from_mesh(data, filename, fmt, scale, options.axis)
+        section, report = section_from_mesh(data, filename, fmt, scale, options.axis, option_name("axis", options.front_end))
         depth = float(options.depth_mm) if options.depth_mm is not None else report["extent_along_axis_mm"]
     obj: dict[str, Any] = {"name": options.name or PurePath(filename).stem or "part", "section": section, "depth_mm": round(depth, 6)}
     if options.clearance_mm is not None:

@@ -226,8 +226,10 @@ def _slice(mesh_local, heights: np.ndarray, filename: str) -> list[Polygon]:
     return out
 
 
-def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None, axis_opt: str | None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(section dict, report) of a columnar mesh part, or CadError."""
+def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None, axis_opt: str | None,
+                      axis_name: str = "--axis") -> tuple[dict[str, Any], dict[str, Any]]:
+    """(section dict, report) of a columnar mesh part, or CadError; `axis_name` is how a refusal names
+    the axis option (the CLI's flag by default)."""
     import trimesh
 
     given = parse_axis(axis_opt)
@@ -252,7 +254,7 @@ def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None,
             f"{filename}: not columnar along the axis ({axis_txt}): {int(bad.sum())} faces are neither walls nor caps, "
             f"up to {dev:.3g} degrees off (tolerance {WALL_ANGLE_TOL_DEG} degrees), the worst {_where(p)}; "
             "a tapered, twisted or stepped part, or one with chamfered, rounded or slanted ends, has no constant "
-            "section (export the plain prism; set --axis if the insertion axis is another direction)",
+            f"section (export the plain prism; set {axis_name} if the insertion axis is another direction)",
         )
     heights = lo + extent * (np.arange(SLICES) + 0.5) / SLICES
     slices = _slice(local, heights, filename)

@@ -73,6 +73,9 @@ class AssemblyObjectRow(Base):
     name: Mapped[str] = mapped_column(String(200), index=True)
     geometry: Mapped[dict[str, Any]]
     features: Mapped[dict[str, Any]]
+    cad_import: Mapped[dict[str, Any] | None] = mapped_column(
+        nullable=True, doc="The import report of the CAD file it was read from (format, file, axis, ...); none for JSON geometry."
+    )
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
 

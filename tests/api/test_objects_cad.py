@@ -23,6 +23,10 @@ def test_an_stl_is_stored_as_its_object(client):
     assert out["geometry"]["clearance_mm"] == 0.05 and out["geometry"]["depth_mm"] == 20.0
     assert out["features"]["shape_scale"] == pytest.approx(features(parse_assembly_object(out["geometry"]))["shape_scale"])
     assert client.get(f"/api/v1/objects/{out['id']}").json() == out
+    # the import report is kept with the object (its page shows it); JSON geometry has none
+    assert out["cad_import"]["file"] == "pin-d10.stl" and out["cad_import"]["format"] == "stl" and out["cad_import"]["kind"] == "circle"
+    listed = client.get("/api/v1/objects", params={"limit": 200}).json()["items"]
+    assert next(o for o in listed if o["id"] == out["id"]) == out
 
 
 def test_a_dxf_with_its_depth_name_and_units(client):

@@ -1,5 +1,6 @@
-"""The new-object form with a CAD file: the extracted section is previewed before it is stored; a refused
-file shows the server's reason next to the file field and stores nothing."""
+"""The new-object form with a CAD file: the extracted section is previewed, with its sizes and shape
+scales, before it is stored; a refused file shows the server's reason next to the file field, in the
+form's words, and stores nothing."""
 
 from __future__ import annotations
 
@@ -35,6 +36,9 @@ def test_an_stl_is_previewed_then_stored(page_, web_server):
     _choose(page, "hex.stl", export(extrude(HEXAGON, 18.0), "stl"))
     expect(page.locator("#cad-summary")).to_contain_text("regular_polygon section, depth 18 mm")
     page.wait_for_selector("#section-preview svg polygon")
+    # the sizes, to check the units before storing: the hexagon's circumradius 8 mm spans 16 x 13.86 mm
+    dims = page.locator("#cad-dimensions").inner_text()
+    assert "6 · 8" in dims and "16 × 13.86" in dims and "18" in dims and "shape scales" in dims, dims
     assert "ui-hex-prism" not in _stored(web_server)  # previewing stores nothing
     screenshot(page, "objects-cad-preview")
     page.click("#geometry-submit")
@@ -56,6 +60,8 @@ def test_a_dxf_needs_its_depth_and_a_taper_is_refused_next_to_the_file(page_, we
     _choose(page, "taper.stl", export(loft(ring(5.0), ring(4.6), 20.0), "stl"))
     page.fill("#f-depth_mm", "")
     expect(page.locator('[data-error-for="file"]')).to_contain_text("not columnar")
+    refusal = page.locator('[data-error-for="file"]').inner_text()
+    assert "the “Insertion axis” field" in refusal and "--axis" not in refusal, refusal  # the form's field, not the CLI's flag
     page.click("#geometry-submit")
     expect(page.locator('[data-error-for="file"]')).to_contain_text("not columnar")
     screenshot(page, "objects-cad-refused")
@@ -66,6 +72,10 @@ def test_a_dxf_needs_its_depth_and_a_taper_is_refused_next_to_the_file(page_, we
 def test_leaving_the_file_kind_restores_the_depth(page_):
     page, log = page_
     assert page.input_value("#f-depth_mm") == ""  # a mesh's depth is its length unless given
+    depth = page.locator("#f-depth_mm")  # its placeholder fits the box (the rest is said below it)
+    assert depth.evaluate("e => { const c = document.createElement('canvas').getContext('2d'); c.font = getComputedStyle(e).font;"
+                          " return c.measureText(e.placeholder).width <= e.clientWidth - 8; }")
+    expect(page.locator("#depth-hint")).to_contain_text("required")
     page.select_option("#f-section\\.kind", "circle")
     assert page.input_value("#f-depth_mm") == "20"
     assert page.locator("#material-row").is_visible()

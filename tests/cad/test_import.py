@@ -98,6 +98,9 @@ def refusal(data: bytes, filename: str, **options) -> tuple[str, str]:
 def test_a_tapered_part_is_refused_with_where():
     field, reason = refusal(export(loft(ring(5.0), ring(4.8), 20.0), "stl"), "taper.stl")
     assert field == "file" and "not columnar" in reason and "taper.stl" in reason and "near (" in reason
+    # the axis option as the asking front end spells it: the CLI's flag, the API's form field
+    assert "set --axis if" in reason
+    assert "set `axis` if" in refusal(export(loft(ring(5.0), ring(4.8), 20.0), "stl"), "taper.stl", front_end="api")[1]
 
 
 def test_a_twisted_part_is_refused():

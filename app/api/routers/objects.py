@@ -48,7 +48,8 @@ def object_json(row: AssemblyObjectRow) -> dict[str, Any]:
     again through pydantic (see the page-serialisation figure in docs/benchmarks.md); the
     schemathesis test checks that these bodies still conform to `ObjectOut`.
     """
-    return {"id": row.id, "name": row.name, "geometry": row.geometry, "features": row.features, "created_at": row.created_at.isoformat()}
+    return {"id": row.id, "name": row.name, "geometry": row.geometry, "features": row.features, "cad_import": row.cad_import,
+            "created_at": row.created_at.isoformat()}
 
 
 def get_object_row(session: SessionDep, object_id: int) -> AssemblyObjectRow:
@@ -136,7 +137,7 @@ async def _cad_import(request: Request) -> tuple[dict[str, Any], dict[str, Any],
         await upload.close()
     pool = cad_pool(CadLimits.from_settings(request.app.state.settings))
     try:  # the thread only waits on the worker's socket: the event loop stays free
-        result = await run_in_threadpool(pool.run, data, upload.filename or "", ImportOptions(**opts))
+        result = await run_in_threadpool(pool.run, data, upload.filename or "", ImportOptions(**opts, front_end="api"))
     except CadPoolBusy as exc:
         raise ApiError(503, exc.detail, headers={"Retry-After": str(math.ceil(exc.retry_after_s))}) from None
     return result.object, result.report, hashlib.sha256(data).hexdigest()
@@ -174,7 +175,8 @@ async def preview_object(request: Request, _: ReadKey) -> JSONResponse:
 
 @router.post("", status_code=201, response_model=ObjectOut, responses=responses(409, 415), openapi_extra=_create_body("#/components/schemas/AssemblyObject-Input"))
 async def create_object(request: Request, session: SessionDep, idem: IdempotencyDep) -> JSONResponse:
-    """Store an assembly object; the answer holds its features (R_hat, area, shape scales, plant gains).
+    """Store an assembly object; the answer holds its features (R_hat, area, shape scales, plant gains)
+    and, for a CAD file, the import report (`cad_import`).
 
     JSON (the assembly object) or multipart/form-data with a CAD `file` (STL, OBJ, PLY, DXF) and
     optional `name`, `clearance_mm`, `depth_mm`, `axis`, `units`, read as `refit geometry import`
@@ -193,7 +195,7 @@ def _store(session: Session, idem: Idempotency, spec: AssemblyObject, identity: 
     feats = features(assembly)
     if bad := _non_finite(feats):
         raise field_error(422, "section", f"the outline gives non-finite features ({bad}); it is outside the model's numeric range")
-    row = AssemblyObjectRow(name=spec.name, geometry=geometry, features=feats)
+    row = AssemblyObjectRow(name=spec.name, geometry=geometry, features=feats, cad_import=identity.get("report"))
     session.add(row)
     session.flush()
     body = object_json(row)

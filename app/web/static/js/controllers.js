@@ -1,6 +1,7 @@
 // Controllers: sources and reconfigured ones, lineage, and artefact downloads checked by sha256.
 import { api, listAll } from "./api.js";
 import { badge, fmt, h, notice, shortSha, table } from "./dom.js";
+import { objectLink } from "./jobs.js";
 
 const DIMS = ["x", "y", "z", "alpha", "beta", "gamma"];
 
@@ -44,7 +45,7 @@ function row(c, objName, byId) {
     : h("span", { class: "muted" }, "gains only");
   return h("tr", { "data-controller-id": c.id },
     h("td", {}, h("a", { href: `#/controllers/${c.id}` }, `#${c.id}`)), h("td", {}, h("a", { href: `#/controllers/${c.id}` }, c.name || "–")), h("td", {}, badge(c.kind)),
-    h("td", {}, objName[c.object_id] ? `${objName[c.object_id]} (#${c.object_id})` : `#${c.object_id}`),
+    h("td", {}, objectLink(c.object_id, objName[c.object_id])),
     DIMS.map((d) => h("td", { class: "num" }, fmt(c.gains[d], 3))),
     h("td", {}, lineage), h("td", {}, artefacts));
 }

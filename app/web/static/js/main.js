@@ -2,6 +2,7 @@
 import { api, ApiError, getKey, onUnauthorized, setKey } from "./api.js";
 import { h, notice } from "./dom.js";
 import { renderObjects } from "./objects.js";
+import { renderObject } from "./object.js";
 import { renderControllers } from "./controllers.js";
 import { renderJobs } from "./jobs.js";
 import { renderJob } from "./job.js";
@@ -14,6 +15,7 @@ let cleanup = () => {};
 
 const routes = [
   [/^#\/objects$/, () => renderObjects(view)],
+  [/^#\/objects\/(\d+)$/, (m) => renderObject(view, Number(m[1]))],
   [/^#\/controllers$/, () => renderControllers(view)],
   [/^#\/controllers\/(\d+)$/, (m) => renderController(view, Number(m[1]))],
   [/^#\/compare(?:\/([\d,]*))?$/, (m) => renderCompare(view, m[1] || "")],
