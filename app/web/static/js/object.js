@@ -1,7 +1,7 @@
 // One object: its drawing, features (R_hat, area, shape scales, plant gains), its section as given, the
 // report of the CAD file it was read from, and the jobs (as their target) and controllers that use it.
 import { listAll } from "./api.js";
-import { badge, fmt, h, kv, loadOrExplain, notice, scrollBox, table } from "./dom.js";
+import { badge, fmt, h, kv, loadOrExplain, notice, percent, scrollBox, table } from "./dom.js";
 import { shippedLabel } from "./evaluation.js";
 import { jobReturn, METHODS } from "./jobs.js";
 import { featureRows, gainsTable, namesakes, sectionDimensions, sectionDrawing } from "./objects.js";
@@ -12,7 +12,7 @@ const IMPORT_ROWS = [
   ["file", "file", String], ["format", "format", String], ["kind", "section found", String],
   ["axis", "insertion axis", (a) => `(${a.map((x) => fmt(x, 3)).join(", ")})`], ["axis_given", "axis", (g) => (g ? "given" : "found from the mesh")],
   ["extent_along_axis_mm", "length along the axis [mm]", fmt], ["faces", "faces", String], ["slices", "slices compared", String],
-  ["max_section_deviation", "largest section deviation", (v) => `${fmt(v * 100, 3)} % of the area`],
+  ["max_section_deviation", "largest section deviation", (v) => `${percent(v, 2)} of the area`],
   ["holes_ignored", "holes ignored", String], ["outlines", "outlines", String], ["voids_ignored", "voids ignored", String],
   ["units_from_drawing", "units (the drawing's $INSUNITS)", (u) => u || "not set: mm or as given"],
 ];
