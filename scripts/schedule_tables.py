@@ -12,8 +12,19 @@ from statistics import median
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 
 
-def objects_table(names: tuple[str, ...]) -> None:
-    rows = []
+def budget_row(budget: int, seed: int = 0) -> dict | None:
+    """The budget run's seed-0 point as an objects row (the same scan, seed and held-out starts)."""
+    path = RESULTS / "schedule_budget.json"
+    if not path.is_file():
+        return None
+    d = json.loads(path.read_text())
+    point = next(p for p in d["runs"][seed]["points"] if p["episodes"] == budget)
+    return {"object": d["target"] + " (budget run)", "scan": d["scan"], "best_constant": d["best_constant"],
+            "schedule": point, "schedule_vs_best_constant": point["vs_best_constant"], "search_wall_s": float("nan")}
+
+
+def objects_table(names: tuple[str, ...], extra: list[dict] = ()) -> None:
+    rows = list(extra)
     for name in names:
         path = RESULTS / name
         if path.is_file():
@@ -30,7 +41,8 @@ def objects_table(names: tuple[str, ...]) -> None:
         print(f"| {r['object']} | x{r['scan']['best_scale']:.3g} (x{r['scan']['stable_limit']:.3g}) | {c['mean_return']:.2f} | "
               f"{s['mean_return']:.2f} | {100 * d['relative']:+.1f} % [{d['interval_90'][0]:+.2f}, {d['interval_90'][1]:+.2f}] | "
               f"{d['fraction_better']:.0%} | {c['success_rate']:.0%} -> {s['success_rate']:.0%} | "
-              f"{c['peak_force_n']:.2f} -> {s['peak_force_n']:.2f} | {r['search_wall_s']:.0f} |")
+              f"{c['peak_force_n']:.2f} -> {s['peak_force_n']:.2f} | "
+              + (f"{r['search_wall_s']:.0f} |" if r["search_wall_s"] == r["search_wall_s"] else "- |"))
 
 
 def budget_table() -> None:
@@ -49,6 +61,6 @@ def budget_table() -> None:
 if __name__ == "__main__":
     print("480 search episodes (seed 0):\n")
     objects_table(("schedule_objects.json", "schedule_objects_2.json"))
-    print("\n960 search episodes, the default (seed 0), where 480 gave less than 10 %:\n")
-    objects_table(("schedule_objects_960.json",))
+    print("\n960 search episodes, the default (seed 0):\n")
+    objects_table(tuple(f"schedule_objects_960{s}.json" for s in ("", "b", "c", "d")), [budget_row(960)])
     budget_table()
