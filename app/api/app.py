@@ -46,6 +46,9 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
 
             await run_in_threadpool(prestart, settings)
         app.state.store = LocalArtefactStore(settings.store_dir)
+        from app.cad.isolation import CadLimits, cad_pool
+
+        cad_pool(CadLimits.from_settings(settings)).start()  # warm CAD workers before the first upload
         yield
         db.dispose()
 

@@ -154,11 +154,20 @@ class CadPool:
         finally:
             self._admitted.release()
 
+    def start(self) -> None:
+        """Start the workers now (they warm up in the background), so that the first import does not wait
+        for a worker's interpreter and OpenCASCADE to load (seconds; much more on a loaded machine)."""
+        with self._lock:
+            self._start_locked()
+
+    def _start_locked(self) -> None:
+        if not self._started:
+            self._started = True
+            self._idle.extend(_Worker(self.limits) for _ in range(self.limits.workers))
+
     def _take(self) -> _Worker:
         with self._lock:
-            if not self._started:  # start them all at once: the others warm up while this job runs
-                self._started = True
-                self._idle.extend(_Worker(self.limits) for _ in range(self.limits.workers))
+            self._start_locked()  # all at once: the others warm up while this job runs
             ready = [w for w in self._idle if w.poll_ready(0)]
             if not self._idle:  # a replacement failed to start (Popen raised): start one for this job
                 return _Worker(self.limits)
