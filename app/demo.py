@@ -92,11 +92,20 @@ def follow(client: httpx.Client, job_id: int) -> dict:
         task = bar.add_task("job", total=1.0, stage="queued", note="")
         while True:
             try:
-                with client.stream("GET", f"/api/v1/reconfigurations/{job_id}/events", timeout=None) as resp:
+                with client.stream("GET", f"/api/v1/reconfigurations/{job_id}/events", params={"max_seconds": 3600},
+                                   timeout=None) as resp:
                     resp.raise_for_status()
+                    event = "job"
                     for line in resp.iter_lines():
+                        if line.startswith("event: "):
+                            event = line[7:].strip()
                         if not line.startswith("data: "):
                             continue
+                        if event == "end":  # the stream's own end: max_seconds reached (reconnect) or the key refused
+                            reason = json.loads(line[6:]).get("reason", "")
+                            if "max_seconds" not in reason:
+                                raise SystemExit(f"the job's event stream ended: {reason}")
+                            break
                         job = json.loads(line[6:])
                         live = (job.get("result") or {}).get("live") or {}
                         if job.get("stage") == "transfer" and "episode" in live:
