@@ -507,6 +507,6 @@ def stages_of(job: JobView) -> tuple[str, ...]:
     if not has_agent(job):
         out.remove("transfer")
     if job.params.get("with_direct_baseline") and job.params.get("method", "wdpd") != "direct":
-        out.insert(out.index("evaluate"), "baseline")
+        out.insert(out.index("schedule"), "baseline")  # after transfer: its span, then the schedule's
     return tuple(out)
 
