@@ -158,9 +158,18 @@ def _state_and_parent(stat: Path) -> tuple[str, int] | None:
 
 
 def child_pids(pid: int) -> list[int]:
-    """The live (not zombie) child processes of `pid`, read from /proc."""
+    """The live (not zombie) child processes of `pid` but its CAD import workers, read from /proc (the API
+    starts those itself, app/cad/isolation.py; these tests count the job workers that `refit serve` runs)."""
     return [int(stat.parent.name) for stat in Path("/proc").glob("[0-9]*/stat")
-            if (info := _state_and_parent(stat)) is not None and info[1] == pid and info[0] != "Z"]
+            if (info := _state_and_parent(stat)) is not None and info[1] == pid and info[0] != "Z"
+            and not _is_cad_worker(stat.parent)]
+
+
+def _is_cad_worker(proc: Path) -> bool:
+    try:
+        return b"app.cad.isolation" in (proc / "cmdline").read_bytes()
+    except OSError:
+        return False
 
 
 def pid_alive(pid: int) -> bool:
