@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -192,12 +193,18 @@ class GainSchedule:
         z = (np.asarray(force_n, dtype=float) - self.threshold_n) / self.width_n
         return 0.5 * (1.0 + np.tanh(0.5 * z))  # the logistic sigmoid, without overflow for large |z|
 
-    def scales(self, force_n: float | np.ndarray) -> np.ndarray:
-        """Gain scales (..., 6) of the ETCL gains at filtered contact force |F| [N]."""
-        w = self.contact_weight(force_n)[..., None]
+    @cached_property
+    def per_dimension(self) -> tuple[np.ndarray, np.ndarray]:
+        """The contact and free-motion scales of x, y, z, alpha, beta, gamma (gamma at x1), built once:
+        `action` runs every control period."""
         contact = np.array([self.contact_lateral] * 2 + [self.contact_axial] + [self.contact_tilt] * 2 + [1.0])
         free = np.array([self.free_lateral] * 2 + [self.free_axial] + [self.free_tilt] * 2 + [1.0])
-        return free + (contact - free) * w
+        return contact, free
+
+    def scales(self, force_n: float | np.ndarray) -> np.ndarray:
+        """Gain scales (..., 6) of the ETCL gains at filtered contact force |F| [N]."""
+        contact, free = self.per_dimension
+        return free + (contact - free) * self.contact_weight(force_n)[..., None]
 
     def action(self, observation: np.ndarray) -> np.ndarray:
         """Revision factors a = s - 1 for a normalised observation (the env's), float32 (6,)."""
@@ -222,8 +229,7 @@ def schedule_actor(schedule: GainSchedule):
         def __init__(self) -> None:
             super().__init__()
             v = schedule.vector()
-            contact = [v[0], v[0], v[2], v[4], v[4], 1.0]
-            free = [v[1], v[1], v[3], v[5], v[5], 1.0]
+            contact, free = schedule.per_dimension
             self.register_buffer("contact", torch.tensor(contact, dtype=torch.float32))
             self.register_buffer("free", torch.tensor(free, dtype=torch.float32))
             self.register_buffer("parameters_", torch.tensor(v, dtype=torch.float32))  # stored in safetensors

@@ -180,12 +180,10 @@ def objective(returns: Sequence[float], cfg: ScheduleSearchConfig) -> float:
 def _stable_limit(rows: list[dict], growth: float) -> float:
     """Largest scale, going up, that succeeds on every start without force growth (tuner's rule); when
     none does, the smallest scale tried (the search may then only go lower, never above what failed)."""
-    by_scale = {r["scale"]: r for r in rows}
     limit = None
     for r in sorted(rows, key=lambda r: r["scale"]):
-        half = by_scale.get(_nearest(by_scale, r["scale"] / 2.0))
-        grows = half is not None and abs(half["scale"] * 2 - r["scale"]) < 1e-9 * r["scale"] and \
-            half["end_force_rms_n"] is not None and r["end_force_rms_n"] is not None and \
+        half = next((h for h in rows if math.isclose(2.0 * h["scale"], r["scale"], rel_tol=1e-9)), None)
+        grows = half is not None and half["end_force_rms_n"] is not None and r["end_force_rms_n"] is not None and \
             r["end_force_rms_n"] > growth * half["end_force_rms_n"]
         ok = r["success_rate"] == 1.0 and r["end_force_rms_n"] is not None and not grows
         if ok:
@@ -193,10 +191,6 @@ def _stable_limit(rows: list[dict], growth: float) -> float:
         elif limit is not None:
             break
     return float(limit if limit is not None else min(r["scale"] for r in rows))
-
-
-def _nearest(by_scale: dict, s: float) -> float | None:
-    return min(by_scale, key=lambda k: abs(math.log(k / s))) if by_scale else None
 
 
 def _row(scale: float, eps: list[dict]) -> dict:
