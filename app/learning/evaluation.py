@@ -63,6 +63,63 @@ def evaluate_policy(env_fn: Callable[[], gym.Env], policy: Policy | None, starts
     }
 
 
+def _evaluate_task(task: dict) -> dict:
+    """One evaluation of `evaluate_concurrently`, in whatever process runs it."""
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from app.learning.envs import peg_in_hole
+
+    policy = task.get("policy")
+    if policy is None:
+        act = None
+    elif "schedule" in policy:
+        from app.control.schedule import GainSchedule
+
+        act = GainSchedule.from_dict(policy["schedule"]).action
+    else:
+        import torch
+
+        from app.learning.agent import load_agent
+
+        torch.set_num_threads(1)
+        act = load_agent(policy["agent_dir"]).act
+    return evaluate_policy(peg_in_hole(task["object"], Gains.from_dict(task["gains"])), act, int(task["starts"]))
+
+
+def evaluate_concurrently(tasks: dict[str, dict], processes: int = 1,
+                          on_done: Callable[[int, int], None] | None = None) -> dict[str, dict]:
+    """`evaluate_policy` of several controllers on the same starts, over up to `processes` spawned
+    processes (each evaluation is independent and resets from its own seeds, so the numbers are the
+    same however they are spread). A task: {"object", "gains" (a dict), "starts", "policy"}, with
+    policy None (the constant gains), {"schedule": GainSchedule dict} or {"agent_dir": path}.
+    `on_done(done, total)` is called in this process as evaluations finish."""
+    names = list(tasks)
+    if processes <= 1 or len(names) <= 1:
+        out = {}
+        for k, name in enumerate(names):
+            out[name] = _evaluate_task(tasks[name])
+            if on_done is not None:
+                on_done(k + 1, len(names))
+        return out
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    pool = ProcessPoolExecutor(min(processes, len(names)), mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = {pool.submit(_evaluate_task, tasks[name]): name for name in names}
+        out, pending = {}, set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=5.0, return_when=FIRST_COMPLETED)
+            for f in done:
+                out[futures[f]] = f.result()
+            if on_done is not None:  # also every 5 s while waiting: the caller renews its lease there
+                on_done(len(out), len(names))
+        return {name: out[name] for name in names}
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
 #: the best-constant search when no constant scan is given (step 8's): scales of the ETCL gains tried on
 #: `BEST_CONSTANT_SEARCH_STARTS` starts of their own (after the evaluation's, so that the choice is not
 #: fitted to the starts it is judged on). Jobs use step 14's constant scan instead (`schedule_search`).
@@ -93,17 +150,21 @@ def paired_difference(a: dict, b: dict, resamples: int = 2000, seed: int = 0) ->
 
 def constant_baselines(env_for: Callable[[Gains], Callable[[], gym.Env]], gains: Gains, starts: int, policy_eval: dict | None,
                        on_start: Callable[[int, int], None] | None = None, scan: dict | None = None,
-                       schedule: dict | None = None, schedule_eval: Callable[[], dict] | None = None) -> dict:
+                       schedule: dict | None = None, schedule_eval: Callable[[], dict] | None = None,
+                       evaluated: dict[str, dict] | None = None) -> dict:
     """The constant controller at the ETCL gains and at the best constant scale, the searched schedule
     when there is one, and the policy when there is one, all on the same seeded starts; the champion
     of them (the controller that ships, `CHAMPION_RULE`) and its paired difference to the best constant.
 
     `env_for(gains)` makes an env factory with those gains. `scan` (a `ScanResult` dict) gives the
     best scale; without it step 8's small search picks it. `schedule_eval()` evaluates the schedule
-    `schedule` (its dict) on the same starts. Returns {"baselines", "champion", "champion_rule",
+    `schedule` (its dict) on the same starts. `evaluated` holds evaluations already run on the same
+    starts (`evaluate_concurrently`), by key: constant_etcl, best_constant (at the scan's best scale),
+    schedule; whatever it lacks runs here. Returns {"baselines", "champion", "champion_rule",
     "vs_best_constant"}.
     """
-    etcl = evaluate_policy(env_for(gains), None, starts, on_start=on_start)
+    evaluated = evaluated or {}
+    etcl = evaluated.get("constant_etcl") or evaluate_policy(env_for(gains), None, starts, on_start=on_start)
     if scan is not None:
         scale = float(scan["best_scale"])
         search_record = {"starts": scan["starts"], "seed_range": "search_seed(0...)", "stable_limit": scan["stable_limit"],
@@ -114,11 +175,13 @@ def constant_baselines(env_for: Callable[[Gains], Callable[[], gym.Env]], gains:
         scale = max(search, key=search.get)
         search_record = {"starts": BEST_CONSTANT_SEARCH_STARTS, "first_seed": evaluation_seed(starts),
                          "mean_return": {f"{k:g}": v for k, v in sorted(search.items())}}
-    best = etcl if scale == 1.0 else evaluate_policy(env_for(gains.scaled(scale)), None, starts, on_start=on_start)
+    best = etcl if scale == 1.0 else evaluated.get("best_constant") or \
+        evaluate_policy(env_for(gains.scaled(scale)), None, starts, on_start=on_start)
     best = {**best, "gain_scale": scale, "gains": gains.scaled(scale).as_dict(), "search": search_record}
     baselines = {"constant_etcl": {**etcl, "gain_scale": 1.0, "gains": gains.as_dict()}, "best_constant": best}
-    if schedule is not None and schedule_eval is not None:
-        baselines["schedule"] = {**schedule_eval(), "schedule": schedule, "gains": gains.as_dict()}
+    if schedule is not None and (schedule_eval is not None or "schedule" in evaluated):
+        baselines["schedule"] = {**(evaluated.get("schedule") or schedule_eval()), "schedule": schedule,
+                                 "gains": gains.as_dict()}
     candidates = dict(baselines)
     if policy_eval is not None:
         candidates["policy"] = policy_eval

@@ -284,8 +284,11 @@ def generation_seeds(cfg: ScheduleSearchConfig, scan_cfg: ScanConfig, generation
 
 def search_schedule(run: EpisodeRunner, cfg: ScheduleSearchConfig = ScheduleSearchConfig(),
                     scan_cfg: ScanConfig = ScanConfig(), *, checkpoint_dir: str | Path | None = None,
-                    on_generation: OnGeneration | None = None, scan: ScanResult | None = None) -> SearchResult:
-    """The constant scan (unless `scan` is given), then CMA-ES from the best constant (module docstring)."""
+                    on_generation: OnGeneration | None = None, scan: ScanResult | None = None,
+                    start: GainSchedule | None = None) -> SearchResult:
+    """The constant scan (unless `scan` is given), then CMA-ES from the best constant (module docstring),
+    or from `start` (a warm start, e.g. the sources' mixture of `app.learning.schedule_transfer`; its
+    spread is `cfg.sigma0`), clipped to the scan's bounds."""
     t0 = time.perf_counter()
     directory = Path(checkpoint_dir) if checkpoint_dir is not None else None
     state = _load_checkpoint(directory, cfg)
@@ -293,10 +296,15 @@ def search_schedule(run: EpisodeRunner, cfg: ScheduleSearchConfig = ScheduleSear
         scan = ScanResult.from_dict(state["scan"])
     elif scan is None:
         scan = constant_scan(run, scan_cfg)
-    state = state or {"config": cfg.to_dict(), "scan": scan.to_dict(), "generations": []}
-    _save_checkpoint(directory, state)
     space = ParameterSpace(scan.bounds())
-    x0 = space.to_unit(GainSchedule.constant(min(scan.best_scale, scan.bounds().scale_max), scan.bounds()))
+    if start is None:
+        start = GainSchedule.constant(min(scan.best_scale, scan.bounds().scale_max), scan.bounds())
+    x0 = space.to_unit(start)
+    if state is not None and not np.allclose(state.get("start", x0), x0, rtol=0, atol=1e-12):
+        raise ValueError(f"{directory / CHECKPOINT}: written by a search from another start; remove it to start over")
+    state = state or {"config": cfg.to_dict(), "scan": scan.to_dict(), "start": [float(u) for u in x0],
+                      "generations": []}
+    _save_checkpoint(directory, state)
     es = _cma(x0, cfg)
     resumed = len(state["generations"])
     total = cfg.generations * cfg.episodes_per_generation

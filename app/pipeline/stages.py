@@ -335,11 +335,14 @@ def _trace(env_fn, policy, seed: int) -> dict:
 
 
 def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
+    """Every candidate controller on the same seeded starts (in parallel over the search's processes),
+    the champion, and a test episode of what ships."""
     from app.control.schedule import GainSchedule
     from app.learning.agent import load_agent
-    from app.learning.evaluation import constant_baselines, evaluate_policy
+    from app.learning.evaluation import constant_baselines, evaluate_concurrently
 
-    agent = load_agent(ctx.job_dir(job.id) / "agent") if has_agent(job) else None
+    agent_dir = ctx.job_dir(job.id) / "agent"
+    agent = load_agent(agent_dir) if has_agent(job) else None
     if job.kind == "train":
         src = load_controller(ctx.db, job.params["controller_id"])
         obj, gains = src.assembly.to_dict(), src.gains
@@ -347,25 +350,32 @@ def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
         obj, gains = load_object(ctx.db, job.target_object_id).to_dict(), job_gains(job)
     env_fn = env_factory(obj, gains)
     starts = int(job.params.get("eval_starts", 100))
+    sched = job.result.get("schedule") or {}
+    schedule = GainSchedule.from_dict(sched["schedule"]) if sched.get("searched") else None
 
-    def on_start(k: int, n: int) -> None:
+    def task(g, policy=None) -> dict:
+        return {"object": obj, "gains": g.as_dict(), "starts": starts, "policy": policy}
+
+    tasks = {"constant_etcl": task(gains)}
+    if agent is not None:
+        tasks["policy"] = task(gains, {"agent_dir": str(agent_dir)})
+    if job.kind != "train" and sched.get("scan") and float(sched["scan"]["best_scale"]) != 1.0:
+        tasks["best_constant"] = task(gains.scaled(float(sched["scan"]["best_scale"])))
+    if schedule is not None:
+        tasks["schedule"] = task(gains, {"schedule": schedule.to_dict()})
+
+    def on_done(k: int, n: int) -> None:
         jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="evaluate", progress=progress("evaluate", k / n),
-                       message=f"evaluation start {k}/{n}")
+                       message=f"evaluation: {k} of {n} controllers on {starts} starts")
 
-    def on_baseline_start(k: int, n: int) -> None:  # renews the lease; the progress stays where it is
-        jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message=f"constant-gain baselines {k}/{n}")
-
-    evaluation = evaluate_policy(env_fn, agent.act, starts, on_start=on_start) if agent is not None else {}
+    evaluated = evaluate_concurrently(tasks, processes=search_processes(ctx), on_done=on_done)
+    evaluation = evaluated.pop("policy", {})
     if job.kind == "train":
-        evaluation["baselines"] = {"constant_etcl": evaluate_policy(env_fn, None, starts, on_start=on_baseline_start)}
+        evaluation["baselines"] = {"constant_etcl": evaluated["constant_etcl"]}
     else:
-        sched = job.result.get("schedule") or {}
-        schedule = GainSchedule.from_dict(sched["schedule"]) if sched.get("searched") else None
         evaluation.update(constant_baselines(
-            lambda g: env_factory(obj, g), gains, starts, evaluation if agent is not None else None, on_baseline_start,
-            scan=sched.get("scan"), schedule=schedule.to_dict() if schedule else None,
-            schedule_eval=(lambda: evaluate_policy(env_fn, schedule.action, starts, on_start=on_baseline_start))
-            if schedule else None))
+            lambda g: env_factory(obj, g), gains, starts, evaluation if agent is not None else None,
+            scan=sched.get("scan"), schedule=schedule.to_dict() if schedule else None, evaluated=evaluated))
     jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, message="recording a test episode")
     set_result(ctx, job.id, "evaluation", evaluation)
     set_result(ctx, job.id, "test_episode", _trace(env_fn, shipped_policy(job.kind, evaluation, agent), seed=0))
