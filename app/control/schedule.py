@@ -206,11 +206,16 @@ class GainSchedule:
         contact, free = self.per_dimension
         return free + (contact - free) * self.contact_weight(force_n)[..., None]
 
-    def action(self, observation: np.ndarray) -> np.ndarray:
-        """Revision factors a = s - 1 for a normalised observation (the env's), float32 (6,)."""
+    def observed_scales(self, observation: np.ndarray) -> np.ndarray:
+        """Gain scales (6,) for a normalised observation (the env's): the contact force is |F| of its
+        force components, in `force_unit_n`."""
         obs = np.asarray(observation, dtype=float)
         force = math.sqrt(float(obs[6] ** 2 + obs[7] ** 2 + obs[8] ** 2)) * self.force_unit_n
-        return (self.scales(force) - 1.0).astype(np.float32)
+        return self.scales(force)
+
+    def action(self, observation: np.ndarray) -> np.ndarray:
+        """Revision factors a = s - 1 for a normalised observation (the env's), float32 (6,)."""
+        return (self.observed_scales(observation) - 1.0).astype(np.float32)
 
     __call__ = action
 

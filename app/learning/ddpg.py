@@ -103,11 +103,21 @@ class Distillation(Protocol):
     def critic_term(self, obs: torch.Tensor, action: torch.Tensor, q: torch.Tensor) -> torch.Tensor: ...
 
 
-def init_networks(spec: NetworkSpec, seed: int) -> tuple[Actor, Critic]:
-    """Actor and critic initialised from the seed alone (the global torch RNG is left untouched)."""
+def init_networks(spec: NetworkSpec, seed: int, actor_output_init: float | None = None) -> tuple[Actor, Critic]:
+    """Actor and critic initialised from the seed alone (the global torch RNG is left untouched).
+
+    `actor_output_init` > 0 redraws the actor's output layer from U(-x, x) (the DDPG paper's 3e-3), so
+    that the first policy's actions are close to a = 0: for a residual actor, the controller it revises.
+    """
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
-        return Actor(spec), Critic(spec)
+        actor, critic = Actor(spec), Critic(spec)
+        if actor_output_init:
+            output = actor[-2]  # the last Linear, before the tanh
+            with torch.no_grad():
+                output.weight.uniform_(-actor_output_init, actor_output_init)
+                output.bias.uniform_(-actor_output_init, actor_output_init)
+        return actor, critic
 
 
 @dataclass
@@ -145,12 +155,14 @@ def train(
     on_episode: OnEpisode | None = None,
     checkpoint_dir: str | Path | None = None,
     extra_state: dict | None = None,
+    actor_output_init: float | None = None,
 ) -> TrainResult:
     """Train a DDPG agent (with optional distillation terms), resuming from `checkpoint_dir` if it holds one.
 
     `on_episode(episode, n_episodes, episode_return, info)` is called after each episode (episode
     counts from 1); returning False stops the run after a checkpoint, an exception propagates (the
     last periodic checkpoint stays). `extra_state` is stored in the checkpoint's JSON.
+    `actor_output_init` goes to `init_networks` (a resumed run takes its networks from the checkpoint).
     """
     cfg.validate()
     t_start = time.perf_counter()
@@ -160,7 +172,7 @@ def train(
     act_dim = int(np.prod(env.action_space.shape))
     spec = cfg.network(obs_dim, act_dim)
     rng, tgen = make_generators(cfg.seed)
-    actor, critic = init_networks(spec, cfg.seed)
+    actor, critic = init_networks(spec, cfg.seed, actor_output_init)
     actor, critic = actor.to(device), critic.to(device)
     actor_t, critic_t = copy.deepcopy(actor), copy.deepcopy(critic)
     for p in (*actor_t.parameters(), *critic_t.parameters()):
