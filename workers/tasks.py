@@ -1,4 +1,5 @@
-"""Thin Celery tasks over app/pipeline: each message carries a job id (and a source id for a part).
+"""Thin Celery tasks over app/pipeline: each message carries a job id (and a source id for a part):
+`refit.advance`, `refit.similarity_part` and `refit.schedule_chunks` (a share of a schedule search).
 
 Transient errors (the database or Redis briefly unreachable) are retried with exponential backoff;
 any other error ends the job `failed` with a readable message and the worker takes the next job.
@@ -18,7 +19,7 @@ from celery import signals
 from kombu.exceptions import OperationalError as KombuOperationalError
 from sqlalchemy.exc import DBAPIError, OperationalError
 
-from app.pipeline import jobs, presence, runner
+from app.pipeline import jobs, presence, runner, schedule_fanout
 from app.pipeline.context import PipelineContext
 from app.settings import get_settings
 from workers.celery_app import celery_app
@@ -42,6 +43,7 @@ def context() -> PipelineContext:
             get_settings(), _owner,
             dispatch_advance=lambda job_id: advance_task.apply_async(args=[job_id]),
             dispatch_part=lambda job_id, source_id: similarity_part_task.apply_async(args=[job_id, source_id]),
+            dispatch_chunks=lambda job_id: schedule_chunks_task.apply_async(args=[job_id]),
         )
     return _ctx
 
@@ -83,6 +85,19 @@ def similarity_part_task(self, job_id: int, source_id: int) -> str:
         return runner.similarity_part(context(), job_id, source_id)
     except Exception as exc:  # noqa: BLE001
         _fail_unless_transient(job_id, exc)
+        return "failed"
+
+
+@celery_app.task(name="refit.schedule_chunks", bind=True, base=JobTask, **RETRY)
+def schedule_chunks_task(self, job_id: int) -> str:
+    """Help with a job's schedule search: run its open chunks until none is left (the cluster's fan-out).
+    A chunk that fails here is given back, so the stage's own worker meets the error and fails the job."""
+    try:
+        return f"ran {schedule_fanout.help_with(context(), job_id)} chunks"
+    except TRANSIENT:
+        raise
+    except Exception:  # noqa: BLE001 - the stage's worker runs the chunk again and reports the error
+        log.exception("job %s: a schedule chunk failed", job_id)
         return "failed"
 
 

@@ -5,14 +5,20 @@
 with the schedule as the policy (a float is a constant scale of the gains). Episodes are independent,
 so a pool splits a generation's candidates x starts over processes; the records come back in order
 and are the same numbers whatever the pool's size (each episode resets from its own seed).
+
+On the cluster the same episodes travel as JSON (`encode_schedule`, `run_episodes`: app/pipeline/
+schedule_fanout.py shares them out over the workers); each process keeps its envs (`cached_env`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
+from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -21,6 +27,9 @@ from app.control.schedule import GainSchedule
 _ENV: Any = None  # the pool worker's env (one per process, reused across episodes)
 #: fewer episodes than this run in this process: a pool's start (seconds of imports) would cost more
 POOL_MIN_EPISODES = 16
+#: envs a process keeps for `cached_env` (one per object and gains; a worker may serve a few jobs in turn)
+CACHED_ENVS = 4
+_ENVS: "OrderedDict[str, Any]" = OrderedDict()
 
 
 def _make_env(assembly: dict, gains: dict | None, config: dict | None):
@@ -46,6 +55,42 @@ def run_one(env, schedule: GainSchedule | float | None, seed: int) -> dict:
             break
     return {"seed": int(seed), "return": float(total), "success": bool(info["success"]), "steps": steps,
             "peak_force_n": peak, "end_force_rms_n": info["end_force_rms_n"], "failure": info["failure"]}
+
+
+def encode_schedule(schedule: GainSchedule | float | None) -> dict | float | None:
+    """A schedule as JSON (its dict), a constant scale as itself: `decode_schedule` gives back the same
+    numbers (JSON keeps a float's every bit), so an episode run from the JSON is the same episode."""
+    return schedule.to_dict() if isinstance(schedule, GainSchedule) else schedule
+
+
+def decode_schedule(value: dict | float | None) -> GainSchedule | float | None:
+    return GainSchedule.from_dict(value) if isinstance(value, dict) else value
+
+
+def cached_env(assembly: dict, gains: dict | None, config: dict | None = None):
+    """This process's env for (object, gains, config), built once: a MuJoCo model takes a second to
+    compile, a chunk of episodes a few. The least recently used of more than CACHED_ENVS is closed."""
+    key = hashlib.sha256(json.dumps([assembly, gains, config], sort_keys=True).encode()).hexdigest()
+    env = _ENVS.pop(key, None)
+    if env is None:
+        env = _make_env(assembly, gains, config)
+    _ENVS[key] = env
+    while len(_ENVS) > CACHED_ENVS:
+        _ENVS.popitem(last=False)[1].close()
+    return env
+
+
+def run_episodes(env_spec: dict, episodes: Sequence[tuple[dict | float | None, int]],
+                 after_episode: Callable[[int], Any] | None = None) -> list[dict]:
+    """Records of encoded (schedule, seed) pairs on the cached env of `env_spec` {"assembly", "gains",
+    "config"}; `after_episode(done)` runs after each one (a claim's renewal)."""
+    env = cached_env(env_spec["assembly"], env_spec.get("gains"), env_spec.get("config"))
+    out = []
+    for schedule, seed in episodes:
+        out.append(run_one(env, decode_schedule(schedule), int(seed)))
+        if after_episode is not None:
+            after_episode(len(out))
+    return out
 
 
 def _init(assembly: dict, gains: dict | None, config: dict | None) -> None:

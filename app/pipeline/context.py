@@ -17,11 +17,12 @@ def _no_dispatch(*_args) -> None:  # pragma: no cover - replaced by the transpor
 
 @dataclass
 class PipelineContext:
-    """Database, artefact store, scratch folder and the two ways to hand work on.
+    """Database, artefact store, scratch folder and the ways to hand work on.
 
     `dispatch_advance(job_id)` queues the next step of a job; `dispatch_part(job_id, source_id)`
-    queues one source's similarity evaluation. The Celery tasks pass functions that send messages;
-    tests and the embedded runner can pass plain calls.
+    queues one source's similarity evaluation; `dispatch_chunks(job_id)` asks one more worker to help
+    with the job's open schedule-search chunks (on the cluster only: app/pipeline/schedule_fanout.py).
+    The Celery tasks pass functions that send messages; tests and the embedded runner can pass plain calls.
     """
 
     settings: Settings
@@ -32,6 +33,7 @@ class PipelineContext:
     lease_s: float = 120.0
     dispatch_advance: Callable[[int], None] = _no_dispatch
     dispatch_part: Callable[[int, int], None] = _no_dispatch
+    dispatch_chunks: Callable[[int], None] = _no_dispatch
     #: torch threads per worker process; one keeps two workers on two cores from fighting
     torch_threads: int = 1
 

@@ -20,7 +20,7 @@ from sqlalchemy import delete, select, update
 
 from app.pipeline import jobs, presence, stages
 from app.pipeline.context import PipelineContext
-from app.registry.models import IdempotencyRecord, Job, utcnow
+from app.registry.models import IdempotencyRecord, Job, ScheduleChunk, utcnow
 
 log = logging.getLogger("refit.pipeline")
 
@@ -182,12 +182,15 @@ def reap(ctx: PipelineContext) -> list[int]:
 
 
 def clean_up(ctx: PipelineContext) -> dict[str, int]:
-    """Scheduled housekeeping: idempotency records past their TTL, scratch folders of jobs finished
-    longer than `scratch_ttl_s` ago, and store temporary files as old (a crashed upload's)."""
+    """Scheduled housekeeping: idempotency records past their TTL, the schedule-search chunks of finished
+    jobs (a cancelled or failed job's, or a stage's that died before deleting them), scratch folders of
+    jobs finished longer than `scratch_ttl_s` ago, and store temporary files as old (a crashed upload's)."""
     now = utcnow()
     with ctx.db.session() as s:
         idem = s.execute(delete(IdempotencyRecord).where(
             IdempotencyRecord.created_at < now - dt.timedelta(seconds=ctx.settings.idempotency_ttl_s))).rowcount
+        chunks = s.execute(delete(ScheduleChunk).where(ScheduleChunk.job_id.in_(
+            select(Job.id).where(Job.state.in_(jobs.TERMINAL_STATES))))).rowcount
         s.commit()
         finished = set(s.scalars(select(Job.id).where(
             Job.state.in_(jobs.TERMINAL_STATES),
@@ -199,7 +202,7 @@ def clean_up(ctx: PipelineContext) -> dict[str, int]:
                 shutil.rmtree(d, ignore_errors=True)
                 scratch += 1
     tmp = ctx.store.remove_stale_temporaries(ctx.settings.scratch_ttl_s)
-    return {"idempotency_records": idem, "scratch_folders": scratch, "store_temporaries": tmp}
+    return {"idempotency_records": idem, "schedule_chunks": chunks, "scratch_folders": scratch, "store_temporaries": tmp}
 
 
 def format_exception(exc: BaseException) -> str:

@@ -273,14 +273,33 @@ def search_processes(ctx: PipelineContext) -> int:
     return max(1, int(n))
 
 
+def schedule_configs(params: dict[str, Any]):
+    """The constant scan's and the search's settings for a job's params (ScanConfig, ScheduleSearchConfig)."""
+    from app.learning.schedule_search import ScanConfig, ScheduleSearchConfig
+
+    episodes = int(params.get("schedule_episodes", DEFAULT_SCHEDULE_EPISODES))
+    return (ScanConfig(starts=int(params.get("scan_starts", ScanConfig.starts))),
+            ScheduleSearchConfig(episodes=episodes, seed=int(params.get("seed", 0))))
+
+
+def schedule_runner(ctx: PipelineContext, job: JobView, assembly: dict, gains: dict):
+    """Where the search's episodes run: on the cluster (REFIT_BROKER_URL set) over its workers, chunk by
+    chunk (app/pipeline/schedule_fanout.py); embedded, on this worker's local process pool."""
+    if ctx.settings.broker_url:
+        from app.pipeline.schedule_fanout import ClusterEpisodes
+
+        return ClusterEpisodes(ctx, job.id, assembly, gains)
+    from app.learning.schedule_episodes import ScheduleEpisodes
+
+    return ScheduleEpisodes(assembly, gains, processes=search_processes(ctx))
+
+
 def run_schedule(ctx: PipelineContext, job: JobView) -> None:
     """The constant scan and the schedule search (CMA-ES), resuming from the job's checkpoint."""
-    from app.learning.schedule_episodes import ScheduleEpisodes
-    from app.learning.schedule_search import ScanConfig, ScheduleSearchConfig, constant_scan, search_schedule
+    from app.learning.schedule_search import constant_scan, search_schedule
 
     target = load_object(ctx.db, job.target_object_id)
-    episodes = int(job.params.get("schedule_episodes", DEFAULT_SCHEDULE_EPISODES))
-    cfg = ScheduleSearchConfig(episodes=episodes, seed=int(job.params.get("seed", 0)))
+    scan_cfg, cfg = schedule_configs(job.params)
     t0 = time.monotonic()
 
     def on_generation(done: int, total: int, record: dict) -> bool:
@@ -294,16 +313,22 @@ def run_schedule(ctx: PipelineContext, job: JobView) -> None:
         return True
 
     checkpoint = ctx.job_dir(job.id) / "schedule-checkpoint"
-    with ScheduleEpisodes(target.to_dict(), job_gains(job).as_dict(), processes=search_processes(ctx)) as run:
-        scan_cfg = ScanConfig(starts=int(job.params.get("scan_starts", ScanConfig.starts)))
+    with schedule_runner(ctx, job, target.to_dict(), job_gains(job).as_dict()) as run:
         scan = None if (checkpoint / "schedule_search.json").is_file() else constant_scan(run, scan_cfg)
         jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="schedule", progress=progress("schedule", 0.2),
                        message="constant scan done" if scan else "resuming the schedule search")
         res = search_schedule(run, cfg, scan_cfg, checkpoint_dir=checkpoint, on_generation=on_generation, scan=scan)
+        fan_out = run.tally() if hasattr(run, "tally") else None  # only the cluster's runner has chunks
     out = res.to_dict()
+    if fan_out is not None:
+        out["fan_out"] = fan_out  # which workers ran the episodes (the cluster's chunks)
     out["config"] = cfg.to_dict()
     out["searched"] = cfg.generations > 0  # a budget below one generation (48 episodes) searches nothing
     set_result(ctx, job.id, "schedule", out)
+    if fan_out is not None:  # the records are in the result now (housekeeping removes what a crash here leaves)
+        from app.pipeline.schedule_fanout import forget
+
+        forget(ctx.db, [job.id])
 
 
 # ------------------------------------------------------------------------------------ evaluation

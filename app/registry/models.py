@@ -172,3 +172,27 @@ class WorkerPresence(Base):
     job_id: Mapped[int | None] = mapped_column(Integer, nullable=True, doc="The job its task works on now, if any.")
     started_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     last_seen_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)
+
+
+class ScheduleChunk(Base):
+    """A slice of one batch of the schedule search's episodes, for the cluster's workers to share.
+
+    The worker that runs the job's schedule stage writes one row per chunk of a batch (the constant
+    scan's, a CMA-ES generation's); any worker claims an open row with a conditional UPDATE, renews
+    `renewed_at` after every episode and writes the episodes' records. `digest` is the sha256 of
+    `spec`, so a restarted stage finds the chunks that were already run. The rows go when the job ends.
+    """
+
+    __tablename__ = "schedule_chunks"
+    __table_args__ = (UniqueConstraint("job_id", "digest", name="uq_schedule_chunks_job_digest"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    digest: Mapped[str] = mapped_column(String(64), doc="sha256 of the canonical JSON of `spec`.")
+    spec: Mapped[dict[str, Any]] = mapped_column(doc="The env (object, gains) and the (schedule, seed) pairs.")
+    claimed_by: Mapped[str | None] = mapped_column(
+        String(120), nullable=True, doc="Worker identity (as in workers.identity) running it, or that ran it."
+    )
+    renewed_at: Mapped[dt.datetime | None] = mapped_column(nullable=True, doc="Claim time, renewed every episode.")
+    records: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True, doc="One record per episode, once run.")
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)

@@ -250,7 +250,7 @@ def test_clean_up_removes_old_records_and_scratch(db, tmp_path):
     from app.pipeline import runner
     from app.pipeline.context import PipelineContext
     from app.registry.keys import create_key
-    from app.registry.models import IdempotencyRecord
+    from app.registry.models import IdempotencyRecord, ScheduleChunk
     from app.registry.store import LocalArtefactStore
     from app.settings import Settings
 
@@ -270,7 +270,13 @@ def test_clean_up_removes_old_records_and_scratch(db, tmp_path):
         s.commit()
     for job_id in (old, recent, running):
         (ctx.job_dir(job_id) / "checkpoint").mkdir()
-    assert runner.clean_up(ctx) == {"idempotency_records": 1, "scratch_folders": 1, "store_temporaries": 0}
+    from app.pipeline.schedule_fanout import chunk_specs, ensure_chunks
+
+    for job_id in (recent, running):  # a finished job's schedule chunks go at once, a running job's stay
+        ensure_chunks(db, job_id, chunk_specs({"assembly": {}, "gains": None, "config": None}, [0.5], [1, 2]))
+    assert runner.clean_up(ctx) == {"idempotency_records": 1, "schedule_chunks": 1, "scratch_folders": 1,
+                                    "store_temporaries": 0}
     assert sorted(p.name for p in ctx.work_root.iterdir()) == sorted(f"job-{j}" for j in (recent, running))
     with db.session() as s:
         assert [r.key for r in s.query(IdempotencyRecord)] == ["new"]
+        assert [c.job_id for c in s.query(ScheduleChunk)] == [running]
