@@ -41,6 +41,8 @@ EVAL_STARTS = int(os.environ.get("REFIT_DEMO_EVAL_STARTS", "100"))
 #: the gain-schedule search's budget and the constant scan's starts (step 14; the API's defaults)
 SCHEDULE_EPISODES = int(os.environ.get("REFIT_DEMO_SCHEDULE_EPISODES", "960"))
 SCAN_STARTS = int(os.environ.get("REFIT_DEMO_SCAN_STARTS", "16"))
+#: Algorithm 1's start states per source (the API's default; a test's 2-episode demo asks for fewer)
+SIMILARITY_SAMPLES = int(os.environ.get("REFIT_DEMO_SIMILARITY_SAMPLES", "16"))
 console = Console(width=None if sys.stdout.isatty() else 120)
 
 
@@ -215,7 +217,8 @@ def main() -> None:
             console.print(f"target {obj['name']} (object {obj['id']}); sources: {', '.join(c['name'] for c in sources)}")
             body = {"target_object_id": obj["id"], "source_controller_ids": [c["id"] for c in sources],
                     "method": "wdpd", "episodes": EPISODES, "seed": 0, "eval_starts": EVAL_STARTS,
-                    "schedule_episodes": SCHEDULE_EPISODES, "scan_starts": SCAN_STARTS}
+                    "schedule_episodes": SCHEDULE_EPISODES, "scan_starts": SCAN_STARTS,
+                    "similarity_samples": SIMILARITY_SAMPLES}
             job = client.post("/api/v1/reconfigurations", json=body,
                               headers={"Idempotency-Key": "demo-A5"}).raise_for_status().json()
             console.print(f"job {job['id']} queued")

@@ -157,7 +157,7 @@ def test_quick_start_make_demo_then_the_printed_way_back_to_the_dashboard(blocks
 
     port = free_port()
     shell = Shell(REPO, newcomer_env(REFIT_DEMO_DIR=str(demo_dir), REFIT_DEMO_EPISODES="2", REFIT_DEMO_EVAL_STARTS="2",
-                                     REFIT_DEMO_SCHEDULE_EPISODES="0", REFIT_DEMO_SCAN_STARTS="1",
+                                     REFIT_DEMO_SCHEDULE_EPISODES="0", REFIT_DEMO_SCAN_STARTS="1", REFIT_DEMO_SIMILARITY_SAMPLES="2",
                                      REFIT_DEMO_PORT=str(port)))
     shell.logs = tmp_path
     ran = []

@@ -78,19 +78,27 @@ def unit_scale(units: str | None) -> float | None:
     return UNITS_MM[units]
 
 
+def check_options(fmt: str, options: ImportOptions) -> float | None:
+    """The options' own errors, which need no parsing (so `CadPool` refuses them before it uses a
+    worker); returns the unit's millimetres (`unit_scale`)."""
+    scale = unit_scale(options.units)
+    if fmt == "dxf":
+        if options.depth_mm is None:
+            raise CadError("depth_mm", "required for a 2-D outline (DXF): the hole depth L in mm")
+        if options.axis not in (None, "", "auto"):
+            raise CadError("axis", "a DXF outline is drawn in its XY plane; the axis is Z and cannot be set")
+    return scale
+
+
 def import_cad(data: bytes, filename: str, options: ImportOptions = ImportOptions()) -> ImportResult:
     """Read a CAD file's bytes and return the assembly object it describes, or raise `CadError`."""
     fmt = file_format(filename)
     if not data:
         raise CadError("file", f"{filename} is empty")
-    scale = unit_scale(options.units)
+    scale = check_options(fmt, options)
     if fmt == "dxf":
         from app.cad.dxf import outline_from_dxf
 
-        if options.depth_mm is None:
-            raise CadError("depth_mm", "required for a 2-D outline (DXF): the hole depth L in mm")
-        if options.axis not in (None, "", "auto"):
-            raise CadError("axis", "a DXF outline is drawn in its XY plane; the axis is Z and cannot be set")
         section, report = outline_from_dxf(data, filename, scale)
         depth = float(options.depth_mm)
     else:

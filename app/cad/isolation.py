@@ -35,7 +35,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path, PurePath
 from typing import Any
 
-from app.cad import CadError, ImportOptions, ImportResult, file_format, import_cad
+from app.cad import CadError, ImportOptions, ImportResult, check_options, file_format, import_cad
 from app.control.geometry import FieldError, GeometryError
 
 log = logging.getLogger(__name__)
@@ -141,6 +141,7 @@ class CadPool:
         what = _what(filename)  # an unknown suffix is refused here, before any worker is used
         if not data:
             raise CadError("file", f"{filename} is empty")
+        check_options(file_format(filename), options)  # and so are options that need no parsing (a DXF's depth)
         retry = max(1, math.ceil(self.limits.time_s))
         if not self._admitted.acquire(blocking=False):
             raise CadPoolBusy(f"all {self.limits.workers} CAD import workers are busy and {self.limits.queue_max} imports wait; try again", retry)

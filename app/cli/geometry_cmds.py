@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Annotated, Optional
@@ -77,8 +78,10 @@ def geometry_import(
         data = part.read_bytes()
     except OSError as exc:
         fail(f"file: cannot read {part} ({exc.strerror})")
-    # parsed in a worker process under the REFIT_CAD_* limits: a reader's crash or hang is an error here
-    pool = CadPool(CadLimits.from_settings(get_settings()))
+    # parsed in a worker process under the REFIT_CAD_* limits: a reader's crash or hang is an error here.
+    # One file, one worker: the pool's others (REFIT_CAD_WORKERS is the API's) would only take the cores
+    # from this one while they load OpenCASCADE, and be killed unused.
+    pool = CadPool(dataclasses.replace(CadLimits.from_settings(get_settings()), workers=1))
     try:
         result = pool.run(data, part.name, ImportOptions(name=name, units=units, axis=axis, depth_mm=depth_mm, clearance_mm=clearance_mm))
     except GeometryError as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import subprocess
+import sys
 import venv
 import zipfile
 from pathlib import Path
@@ -28,10 +29,11 @@ def test_the_readme_example_runs_in_a_fresh_venv_with_numpy_and_onnxruntime_only
     example = re.search(r"```python\n(.*?)```", readme, re.DOTALL).group(1)
 
     env_dir = tmp_path / "venv"
-    venv.EnvBuilder(with_pip=True).create(env_dir)
+    # no pip inside it (ensurepip takes seconds and is not what is tested): this interpreter's pip installs into it
+    venv.EnvBuilder(with_pip=False).create(env_dir)
     py = env_dir / "bin" / "python"
-    pip = subprocess.run([str(py), "-m", "pip", "install", "-q", "numpy", "onnxruntime"], capture_output=True, text=True,
-                         timeout=600)
+    pip = subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q", "numpy", "onnxruntime"],
+                         capture_output=True, text=True, timeout=600)
     assert pip.returncode == 0, pip.stderr
     work = tmp_path / "elsewhere"
     work.mkdir()

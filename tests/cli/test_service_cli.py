@@ -109,7 +109,8 @@ def test_demo_in_a_terminal_keeps_its_dashboard_up_until_ctrl_c(tmp_path: Path):
 
     demo_dir = REPO / "data" / f"test-demo-tty-{os.getpid()}"  # the demo names its files relative to the repository
     env = {**os.environ, "REFIT_DEMO_DIR": str(demo_dir), "REFIT_DEMO_EPISODES": "2", "REFIT_DEMO_EVAL_STARTS": "2",
-           "REFIT_DEMO_SCHEDULE_EPISODES": "0", "REFIT_DEMO_SCAN_STARTS": "1", "COLUMNS": "200"}
+           "REFIT_DEMO_SCHEDULE_EPISODES": "0", "REFIT_DEMO_SCAN_STARTS": "1", "REFIT_DEMO_SIMILARITY_SAMPLES": "2",
+           "COLUMNS": "200"}
     pid, fd = pty.fork()
     if pid == 0:  # the child: the demo, its stdin and stdout the terminal
         os.chdir(REPO)

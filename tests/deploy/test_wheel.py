@@ -55,9 +55,10 @@ def installed(tmp_path_factory) -> Path:
     _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", root / "dist", root / "src"])
     (wheel,) = (root / "dist").glob("refit_assembly-*.whl")
     venv = root / "venv"
-    _run([sys.executable, "-m", "venv", venv])
+    # no pip inside it (ensurepip takes seconds and is not what is tested): this interpreter's pip installs the wheel
+    _run([sys.executable, "-m", "venv", "--without-pip", venv])
     site = Path(_run([venv / "bin" / "python", "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"]).stdout.strip())
-    _run([venv / "bin" / "python", "-m", "pip", "install", "-q", "--no-deps", "--no-index", wheel])
+    _run([sys.executable, "-m", "pip", "--python", venv / "bin" / "python", "install", "-q", "--no-deps", "--no-index", wheel])
     # after the install, so that pip never sees (nor touches) this venv's editable install
     (site / "refit-test-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     return venv

@@ -184,8 +184,10 @@ def test_cli_search_killed_mid_search_resumes_to_the_same_schedule(tmp_path):
     import signal
     import time
 
-    obj = tmp_path / "a1.json"
-    obj.write_text(json.dumps(preset("A", 1).assembly.to_dict()))
+    # B4 (the cuboid) has the fastest episodes of the presets (docs/benchmarks.md, step 14: 3.3x A1's);
+    # what is checked, a kill between generations and an identical resumed result, holds for any object
+    obj = tmp_path / "b4.json"
+    obj.write_text(json.dumps(preset("B", 4).assembly.to_dict()))
     args = [sys.executable, "-m", "app.cli", "schedule", "search", str(obj), "--episodes", "144", "--scan-starts", "1",
             "--processes", "1"]
     whole = subprocess.run([*args, "--out", str(tmp_path / "whole")], capture_output=True, text=True, cwd=REPO, timeout=600)

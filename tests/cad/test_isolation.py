@@ -1,0 +1,44 @@
+"""`CadPool` refuses what needs no parsing (a DXF without its depth, an unknown unit or file type)
+before it starts a worker: such a refusal costs no interpreter and no OpenCASCADE load."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from app.cad import CadError, ImportOptions
+from app.cad.isolation import CadLimits, CadPool
+
+from .parts import cylinder, dxf_bytes, export
+
+
+def cad_workers_of(pid: int) -> list[int]:
+    """Live CAD worker processes whose parent is `pid` (from /proc)."""
+    found = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == pid and b"app.cad.isolation" in (proc / "cmdline").read_bytes():
+                found.append(int(proc.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return found
+
+
+@pytest.mark.parametrize(("data", "filename", "options", "field"), [
+    (dxf_bytes(lambda m: m.add_circle((0, 0), 5)), "disc.dxf", ImportOptions(), "depth_mm"),
+    (dxf_bytes(lambda m: m.add_circle((0, 0), 5)), "disc.dxf", ImportOptions(depth_mm=20, axis="x"), "axis"),
+    (export(cylinder(), "stl"), "pin.stl", ImportOptions(units="furlong"), "units"),
+    (export(cylinder(), "stl"), "pin.iges", ImportOptions(), "file"),
+])
+def test_option_errors_are_refused_before_a_worker_starts(data, filename, options, field):
+    pool = CadPool(CadLimits())
+    try:
+        with pytest.raises(CadError) as refused:
+            pool.run(data, filename, options)
+        assert [e.field for e in refused.value.errors] == [field]
+        assert cad_workers_of(os.getpid()) == []
+    finally:
+        pool.close()
