@@ -8,21 +8,24 @@ What runs:
   the job's and `make demo`'s schedule; B5: `schedule_objects_960.json`).
 - DDPG seeds 0-4 train an actor whose action is a residual on that schedule (`ScheduleResidual`,
   app/learning/residual.py: r = 0 is the schedule exactly; a gain moves by at most x sqrt 2 either way and
-  never leaves the stable set), for 200 episodes, with DDPG's defaults except: no random warm-up (uniform
+  never leaves the stable set), for 120 episodes, with DDPG's defaults except: no random warm-up (uniform
   random residuals would jolt the gains every 10 ms; the first policy is the schedule itself, the
   exploration noise of 0.1 explores around it) and the actor's output layer drawn from U(+-3e-3) (the DDPG
   paper's init), so that training starts at the schedule's return.
-- Why 200 episodes: it is what a default job already spends on DDPG (the WDPD stage), so it is the budget a
-  residual stage would get in a job; the policy at episode 120 (the Fig. 8 budget) is measured as a second
-  budget from the same runs (its checkpoint), at no extra training.
+- Why 120 episodes: the budget of every earlier DDPG measurement on this task (the Fig. 8 rerun, the
+  anchor probes of "Why the agent loses"), so the residual is judged where direct and anchored DDPG were;
+  and on the shared two-core machine one budget of 5 seeds x 2 targets is what fits the time. A second
+  budget, 200 episodes (what a default job spends on DDPG in its WDPD stage), continues the same runs from
+  their checkpoints (the DDPG configuration says 200 episodes from the start and the first phase stops at
+  120, so a continued run is the one a straight 200-episode run would be) when time allows.
 - The trained policy (no exploration noise) and the schedule alone run on the same 100 held-out evaluation
   starts (`evaluation_seed(0..99)`: disjoint from the search's starts and from training's).
 
 The measure, fixed before the run:
 - **The paired difference of mean return (residual - schedule) on the 100 starts, its mean over the 5 seeds,
-  and the number of seeds where it is positive**, per target, at 200 episodes (120 episodes reported the
+  and the number of seeds where it is positive**, per target, at 120 episodes (200 episodes reported the
   same way).
-- **Decision**: residual DDPG adds to the schedule if, at 200 episodes, on both targets the mean over the
+- **Decision**: residual DDPG adds to the schedule if, at 120 episodes, on both targets the mean over the
   seeds is positive and the difference is positive on at least 3 of the 5 seeds. Otherwise a job's default
   stays unchanged.
 - Also recorded per target and seed: the schedule's and the residual's mean return, the paired 90 %
@@ -37,7 +40,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -95,46 +97,46 @@ def evaluate_schedule(target: str, starts: int) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
-def train_and_evaluate(target: str, seed: int, episodes: int, snapshot: int, starts: int) -> dict:
-    """Residual DDPG for one seed; its policy at `snapshot` episodes and at the end on the evaluation's starts."""
+def checkpoint_dir(target: str, seed: int) -> Path:
+    """Where a run's DDPG checkpoint lives between its budgets (data/ is not committed)."""
+    return REPO / "data" / "residual_ddpg" / f"{target}-seed{seed}"
+
+
+def train_and_evaluate(target: str, seed: int, budget: int, total: int, starts: int, fresh: bool) -> dict:
+    """Residual DDPG for one seed up to `budget` of `total` episodes (from scratch when `fresh`, else
+    continuing the run's checkpoint), then its policy on the evaluation's starts."""
+    import shutil
+
     import torch
 
     torch.set_num_threads(1)
-    from app.learning import checkpoint as ckpt
     from app.learning.ddpg import DDPGConfig, train
     from app.learning.envs import peg_in_hole
-    from app.learning.networks import Actor
     from app.learning.residual import DEFAULT_REACH, schedule_residual
 
     obj, schedule = load_schedule(target)
     env_fn = schedule_residual(peg_in_hole(obj, None), schedule, DEFAULT_REACH)
-    # the checkpoint is only the way to the actor at `snapshot`: it is written there and at the end
-    cfg = DDPGConfig(episodes=episodes, warmup_episodes=0, seed=seed, checkpoint_every=snapshot)
-    actors: dict[int, Actor] = {}
-    with tempfile.TemporaryDirectory(prefix="residual-ddpg-") as tmp:
-        def keep_snapshot(episode: int, total: int, episode_return: float, info: dict) -> None:
-            if episode == snapshot and episode < total:
-                arrays, _ = ckpt.load(tmp)
-                actors[episode] = Actor(cfg.network(12, 5))
-                ckpt.restore_module(actors[episode], "actor", arrays)
+    cfg = DDPGConfig(episodes=total, warmup_episodes=0, seed=seed, checkpoint_every=total)
+    directory = checkpoint_dir(target, seed)
+    if fresh:
+        shutil.rmtree(directory, ignore_errors=True)
+    cpu0 = time.process_time()
+    res = train(env_fn, cfg, on_episode=lambda episode, *_: episode < budget, checkpoint_dir=directory,
+                actor_output_init=ACTOR_OUTPUT_INIT)
+    train_cpu = time.process_time() - cpu0
+    if len(res.returns) != budget:
+        raise RuntimeError(f"{directory}: the run is at episode {len(res.returns)}, not {budget}")
+    res.actor.eval()
 
-        cpu0 = time.process_time()
-        res = train(env_fn, cfg, on_episode=keep_snapshot, checkpoint_dir=tmp, actor_output_init=ACTOR_OUTPUT_INIT)
-        train_cpu = time.process_time() - cpu0
-    actors[episodes] = res.actor
-    policies = {}
-    for at, actor in sorted(actors.items()):
-        actor.eval()
+    def policy(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return res.actor(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
 
-        def policy(obs: np.ndarray, actor=actor) -> np.ndarray:
-            with torch.no_grad():
-                return actor(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
-
-        policies[str(at)] = _summary(evaluate_policy(env_fn, policy, starts))
-    return {"target": target, "seed": seed, "settings": {**cfg.as_dict(), "actor_output_init": ACTOR_OUTPUT_INIT,
-                                                         "reach": DEFAULT_REACH},
-            "train_wall_s": res.train_wall_s, "train_cpu_s": train_cpu, "updates": res.updates,
-            "env_steps": res.env_steps, "training_returns": res.returns, "policies": policies}
+    ev = _summary(evaluate_policy(env_fn, policy, starts))
+    return {"target": target, "seed": seed, "budget": budget, "resumed_from": res.resumed_from,
+            "settings": {**cfg.as_dict(), "actor_output_init": ACTOR_OUTPUT_INIT, "reach": DEFAULT_REACH},
+            "train_wall_s": res.train_wall_s, "phase_train_cpu_s": train_cpu, "updates": res.updates,
+            "env_steps": res.env_steps, "training_returns": res.returns, "evaluation": ev}
 
 
 def summarise(schedules: dict, runs: list[dict]) -> dict:
@@ -142,32 +144,38 @@ def summarise(schedules: dict, runs: list[dict]) -> dict:
     out = {}
     for target, sched in schedules.items():
         base = {"per_start": {"return": sched["evaluation"]["returns"]}}
-        mine = sorted((r for r in runs if r["target"] == target), key=lambda r: r["seed"])
         budgets = {}
-        for budget in sorted({b for r in mine for b in r["policies"]}, key=int):
+        for budget in sorted({r["budget"] for r in runs if r["target"] == target}):
             seeds = []
-            for r in mine:
-                ev = r["policies"][budget]
+            for r in sorted((r for r in runs if r["target"] == target and r["budget"] == budget), key=lambda r: r["seed"]):
+                ev = r["evaluation"]
                 d = paired_difference({"per_start": {"return": ev["returns"]}}, base)
+                cpu = sum(q["phase_train_cpu_s"] for q in runs
+                          if q["target"] == target and q["seed"] == r["seed"] and q["budget"] <= budget)
                 seeds.append({"seed": r["seed"], "schedule_return": sched["evaluation"]["mean_return"],
                               "residual_return": ev["mean_return"], "paired_difference": d["mean_difference"],
                               "interval_90": d["interval_90"], "fraction_better": d["fraction_better"],
                               "success_rate": ev["success_rate"], "schedule_success_rate": sched["evaluation"]["success_rate"],
                               "peak_force_n": ev["peak_force_n"], "schedule_peak_force_n": sched["evaluation"]["peak_force_n"],
-                              "end_force_rms_n": ev["end_force_rms_n"], "train_wall_s": r["train_wall_s"],
-                              "train_cpu_s": r["train_cpu_s"]})
+                              "end_force_rms_n": ev["end_force_rms_n"],
+                              "schedule_end_force_rms_n": sched["evaluation"]["end_force_rms_n"],
+                              "train_wall_s": r["train_wall_s"], "train_cpu_s": cpu,
+                              "train_first10_mean": float(np.mean(r["training_returns"][:10])),
+                              "train_last10_mean": float(np.mean(r["training_returns"][-10:]))})
             diffs = [s["paired_difference"] for s in seeds]
-            budgets[budget] = {"seeds": seeds, "mean_paired_difference": float(np.mean(diffs)),
-                               "seeds_positive": int(sum(d > 0 for d in diffs)), "of": len(diffs)}
+            budgets[str(budget)] = {"seeds": seeds, "mean_paired_difference": float(np.mean(diffs)),
+                                    "seeds_positive": int(sum(d > 0 for d in diffs)), "of": len(diffs)}
         out[target] = {"schedule_return": sched["evaluation"]["mean_return"], "budgets": budgets}
     return out
 
 
-def decision(summary: dict, budget: str) -> dict:
-    """The rule of the module docstring at `budget` episodes."""
-    adds = {t: s["budgets"][budget]["mean_paired_difference"] > 0 and s["budgets"][budget]["seeds_positive"] >= SEEDS_POSITIVE_TO_ADD
-            for t, s in summary.items() if budget in s["budgets"]}
-    return {"budget": int(budget), "adds_per_target": adds, "adds": bool(adds) and all(adds.values()),
+def decision(summary: dict, budget: int, seeds: int) -> dict | None:
+    """The rule of the module docstring at `budget` episodes; None until every seed of every target is in."""
+    rows = {t: s["budgets"].get(str(budget)) for t, s in summary.items()}
+    if not rows or any(b is None or b["of"] < seeds for b in rows.values()):
+        return None
+    adds = {t: b["mean_paired_difference"] > 0 and b["seeds_positive"] >= SEEDS_POSITIVE_TO_ADD for t, b in rows.items()}
+    return {"budget": budget, "adds_per_target": adds, "adds": all(adds.values()),
             "rule": f"mean paired difference over seeds > 0 and positive on >= {SEEDS_POSITIVE_TO_ADD} seeds, on every target"}
 
 
@@ -181,14 +189,16 @@ def plot(schedules: dict, runs: list[dict], summary: dict, path: Path) -> None:
     fig, axes = plt.subplots(2, len(targets), figsize=(6 * len(targets), 8), squeeze=False)
     for col, target in enumerate(targets):
         ax = axes[0][col]
-        for r in sorted((r for r in runs if r["target"] == target), key=lambda r: r["seed"]):
-            ax.plot(np.arange(1, len(r["training_returns"]) + 1), moving_average(r["training_returns"]),
-                    label=f"seed {r['seed']}")
-        ax.axhline(schedules[target]["evaluation"]["mean_return"], color="k", ls="--",
-                   label="schedule alone (held-out mean)")
-        ax.set(title=f"{target}: residual DDPG training (10-episode mean)", xlabel="episode", ylabel="return")
-        lo = schedules[target]["evaluation"]["mean_return"]
-        ax.set_ylim(lo - 25, lo + 10)
+        longest = {}
+        for r in runs:  # each seed's curve as far as it has run
+            if r["target"] == target and len(r["training_returns"]) > len(longest.get(r["seed"], [])):
+                longest[r["seed"]] = r["training_returns"]
+        for seed, returns in sorted(longest.items()):
+            ax.plot(np.arange(1, len(returns) + 1), moving_average(returns), label=f"seed {seed}")
+        mean = schedules[target]["evaluation"]["mean_return"]
+        ax.axhline(mean, color="k", ls="--", label="schedule alone (held-out mean)")
+        ax.set(title=f"{target}: residual DDPG training returns (10-episode mean)", xlabel="episode",
+               ylabel="return", ylim=(mean - 25, mean + 10))
         ax.legend(fontsize=8)
         ax = axes[1][col]
         for k, (budget, b) in enumerate(summary[target]["budgets"].items()):
@@ -198,78 +208,84 @@ def plot(schedules: dict, runs: list[dict], summary: dict, path: Path) -> None:
             ax.errorbar(x, y, yerr=err, fmt="o", capsize=3,
                         label=f"{budget} episodes (mean {b['mean_paired_difference']:+.2f}, {b['seeds_positive']}/{b['of']} > 0)")
         ax.axhline(0, color="k", lw=0.8)
-        ax.set(title=f"{target}: residual - schedule, 100 held-out starts (90 % interval)", xlabel="DDPG seed",
-               ylabel="paired difference of mean return")
+        ax.set(title=f"{target}: residual - schedule, {len(schedules[target]['evaluation']['returns'])} held-out "
+                     "starts (90 % interval)", xlabel="DDPG seed", ylabel="paired difference of mean return")
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def write(args, schedules: dict, runs: list[dict], complete: bool) -> None:
-    summary = summarise(schedules, runs) if schedules else {}
-    data = {"about": f"scripts/residual_ddpg.py {' '.join(sys.argv[1:])}".strip(), "complete": complete,
+def write(args, schedules: dict, runs: list[dict]) -> dict:
+    summary = summarise(schedules, runs)
+    data = {"about": f"scripts/residual_ddpg.py {' '.join(sys.argv[1:])}".strip(),
             "measure": "paired difference of mean return (residual - schedule) on the same held-out starts, mean "
                        "over seeds and the number of seeds where it is positive (module docstring)",
-            "episodes": args.episodes, "snapshot": args.snapshot, "eval_starts": args.eval_starts,
+            "budgets": args.budgets, "decision_budget": args.budgets[0], "eval_starts": args.eval_starts,
             "seeds": list(range(args.seeds)), "schedule_sources": {t: SCHEDULE_SOURCES[t] for t in args.targets},
-            "load_average_at_start": args.load_at_start, "processes": args.processes,
-            "summary": summary,
-            "decision": decision(summary, str(args.episodes)) if complete else None,
-            "schedules": schedules, "runs": sorted(runs, key=lambda r: (r["target"], r["seed"]))}
+            "load_average_at_start": args.load_at_start, "processes": args.processes, "wall_s": time.time() - args.t0,
+            "decision": decision(summary, args.budgets[0], args.seeds), "summary": summary,
+            "schedules": schedules, "runs": sorted(runs, key=lambda r: (r["target"], r["seed"], r["budget"]))}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(data, indent=1))
     os.replace(tmp, out)
-    if complete:
+    if runs:
         plot(schedules, runs, summary, out.with_suffix(".png"))
+    return data
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--targets", nargs="*", default=["A5", "B5"], choices=sorted(SCHEDULE_SOURCES))
     ap.add_argument("--seeds", type=int, default=5)
-    ap.add_argument("--episodes", type=int, default=200)
-    ap.add_argument("--snapshot", type=int, default=120, help="also evaluate the policy after this many episodes")
+    ap.add_argument("--budgets", type=int, nargs="+", default=[120, 200],
+                    help="training episodes at which the policy is evaluated; the first decides")
     ap.add_argument("--eval-starts", type=int, default=100)
     ap.add_argument("--processes", type=int, default=1)
     ap.add_argument("--out", default=str(RESULTS / "residual_ddpg.json"))
     args = ap.parse_args()
-    args.load_at_start = [round(v, 2) for v in os.getloadavg()]
+    if args.budgets != sorted(set(args.budgets)):
+        ap.error("--budgets: increasing, no repeats")
+    args.load_at_start, args.t0 = [round(v, 2) for v in os.getloadavg()], time.time()
+    total = args.budgets[-1]
     import multiprocessing
 
     schedules: dict = {}
     runs: list[dict] = []
     with ProcessPoolExecutor(args.processes, mp_context=multiprocessing.get_context("spawn")) as pool:
-        # the schedules first (short; every partial write can then pair the runs done so far with them),
-        # then the trainings, B5's (slower episodes) interleaved with A5's
-        jobs = {pool.submit(evaluate_schedule, t, args.eval_starts): ("schedule", t, None) for t in args.targets}
-        jobs.update({pool.submit(train_and_evaluate, t, s, args.episodes, args.snapshot, args.eval_starts):
-                     ("train", t, s) for s in range(args.seeds) for t in args.targets})
-        for fut in as_completed(jobs):
-            kind, target, seed = jobs[fut]
+        def submit_training(target: str, seed: int, k: int):
+            fut = pool.submit(train_and_evaluate, target, seed, args.budgets[k], total, args.eval_starts, k == 0)
+            jobs[fut] = ("train", target, seed, k)
+
+        # the schedules first (short), then every run's first budget (B5's slower episodes interleaved with
+        # A5's); a run's next budget is queued when its last one is done, behind every first budget
+        jobs = {pool.submit(evaluate_schedule, t, args.eval_starts): ("schedule", t, None, None) for t in args.targets}
+        for s in range(args.seeds):
+            for t in args.targets:
+                submit_training(t, s, 0)
+        while jobs:
+            fut = next(as_completed(jobs))
+            kind, target, seed, k = jobs.pop(fut)
             rec = fut.result()
             if kind == "schedule":
                 schedules[target] = rec
-                print(f"{target} schedule alone: {rec['evaluation']['mean_return']:.2f} "
-                      f"({rec['wall_s']:.0f} s)", flush=True)
+                print(f"{target} schedule alone: {rec['evaluation']['mean_return']:.2f} ({rec['wall_s']:.0f} s)", flush=True)
             else:
                 runs.append(rec)
-                evs = ", ".join(f"{b}: {p['mean_return']:.2f}" for b, p in rec["policies"].items())
-                print(f"{target} seed {seed}: residual {evs} (train {rec['train_wall_s']:.0f} s wall, "
-                      f"{rec['train_cpu_s']:.0f} s CPU)", flush=True)
+                print(f"{target} seed {seed} at {rec['budget']} episodes: residual {rec['evaluation']['mean_return']:.2f} "
+                      f"(train {rec['train_wall_s']:.0f} s wall, {rec['phase_train_cpu_s']:.0f} s CPU this phase)", flush=True)
+                if k + 1 < len(args.budgets):
+                    submit_training(target, seed, k + 1)
             if len(schedules) == len(args.targets):
-                write(args, {t: schedules[t] for t in args.targets}, runs, complete=False)
-    schedules = {t: schedules[t] for t in args.targets}
-    write(args, schedules, runs, complete=True)
-    summary = summarise(schedules, runs)
-    for target, s in summary.items():
+                data = write(args, {t: schedules[t] for t in args.targets}, runs)
+    for target, s in data["summary"].items():
         for budget, b in s["budgets"].items():
             print(f"{target} at {budget} episodes: schedule {s['schedule_return']:.2f}, residual - schedule "
                   f"{b['mean_paired_difference']:+.2f} (mean of {b['of']} seeds), positive on {b['seeds_positive']}",
                   flush=True)
-    print(json.dumps(decision(summary, str(args.episodes))), flush=True)
+    print(json.dumps(data["decision"]), flush=True)
 
 
 if __name__ == "__main__":
