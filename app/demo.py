@@ -38,8 +38,9 @@ GROUP, TARGET_LABEL = "A", 5
 EPISODES = int(os.environ.get("REFIT_DEMO_EPISODES", "120"))
 SERVE_PORT = int(os.environ.get("REFIT_DEMO_PORT", "8000"))
 EVAL_STARTS = int(os.environ.get("REFIT_DEMO_EVAL_STARTS", "100"))
-#: the gain-schedule search's budget and the constant scan's starts (step 14; the API's defaults)
-SCHEDULE_EPISODES = int(os.environ.get("REFIT_DEMO_SCHEDULE_EPISODES", "960"))
+#: the gain-schedule search's budget (unset: the API's default, 240 from the sources' schedules, 960 from
+#: the best constant) and the constant scan's starts (steps 14-15)
+SCHEDULE_EPISODES = int(os.environ["REFIT_DEMO_SCHEDULE_EPISODES"]) if os.environ.get("REFIT_DEMO_SCHEDULE_EPISODES") else None
 SCAN_STARTS = int(os.environ.get("REFIT_DEMO_SCAN_STARTS", "16"))
 #: Algorithm 1's start states per source (the API's default; a test's 2-episode demo asks for fewer)
 SIMILARITY_SAMPLES = int(os.environ.get("REFIT_DEMO_SIMILARITY_SAMPLES", "16"))
@@ -184,6 +185,12 @@ def report(client: httpx.Client, job: dict, base: str) -> None:
                             title=f"{preset(GROUP, TARGET_LABEL).name}: searched gain schedule",
                             best_constant=best)
         console.print(f"the searched schedule (gain scale against contact force): {png.relative_to(ROOT)}")
+    start = (result.get("schedule") or {}).get("start") or {}
+    if start.get("from") == "sources":
+        done = result["schedule"]["config"]["episodes"]
+        console.print(f"the search started from the {len(start['sources'])} sources' own schedules ({start['weights']} "
+                      f"weights): {done} search episodes against the cold search's {start['cold_budget']} "
+                      f"({start['episodes_saved']} saved)")
     cid = result["controller_id"]
     r = client.get(f"/api/v1/controllers/{cid}/artefact")
     r.raise_for_status()
@@ -217,8 +224,9 @@ def main() -> None:
             console.print(f"target {obj['name']} (object {obj['id']}); sources: {', '.join(c['name'] for c in sources)}")
             body = {"target_object_id": obj["id"], "source_controller_ids": [c["id"] for c in sources],
                     "method": "wdpd", "episodes": EPISODES, "seed": 0, "eval_starts": EVAL_STARTS,
-                    "schedule_episodes": SCHEDULE_EPISODES, "scan_starts": SCAN_STARTS,
-                    "similarity_samples": SIMILARITY_SAMPLES}
+                    "scan_starts": SCAN_STARTS, "similarity_samples": SIMILARITY_SAMPLES}
+            if SCHEDULE_EPISODES is not None:
+                body["schedule_episodes"] = SCHEDULE_EPISODES
             job = client.post("/api/v1/reconfigurations", json=body,
                               headers={"Idempotency-Key": "demo-A5"}).raise_for_status().json()
             console.print(f"job {job['id']} queued")

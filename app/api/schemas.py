@@ -171,9 +171,15 @@ class ReconfigurationCreate(BaseModel):
     similarity_samples: int = Field(
         16, ge=1, le=256, description="Start states (in contact) of Algorithm 1 per source: its cost grows linearly "
         "with them, its bootstrap intervals narrow as 1/sqrt of them.")
-    schedule_episodes: int = Field(
-        960, ge=0, le=20_000, description="Episodes of the gain-schedule search (CMA-ES) that runs beside the "
-        "learner (step 14); 0: no search (the paper's stages alone). The constant scan's 144 episodes come on top.")
+    schedule_episodes: int | None = Field(
+        None, ge=0, le=20_000, description="Episodes of the gain-schedule search (CMA-ES) that runs beside the "
+        "learner (step 14); 0: no search (the paper's stages alone). Default: 960 from the best constant, 240 "
+        "when the search starts from the sources' schedules (step 15). The constant scan's 144 episodes come on top.")
+    schedule_start: Literal["auto", "sources", "cold"] = Field(
+        "auto", description="Where the schedule search starts. auto: from the mixture of the sources' own "
+        "schedules (weighted by Algorithm 1's W when the method runs it, else equally) where sources carry one "
+        "that beats their best constant, else from the best constant; sources: from every source's schedule, "
+        "beaten or not; cold: from the best constant.")
     scan_starts: int = Field(
         16, ge=1, le=256, description="Seeded starts per scale of the constant scan (x1/8 to x2 of the ETCL gains), "
         "which picks the best constant and measures the stable limit that bounds the schedule.")

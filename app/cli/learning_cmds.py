@@ -160,6 +160,34 @@ def seed_build(
     print_json({"agents": len(manifest["agents"]), "wall_s": manifest["build"]["wall_s"]})
 
 
+@seed_app.command("schedules")
+def seed_schedules(
+    root: Path = typer.Option(None, help="Registry directory (default models_store/seed)."),
+    episodes: int = typer.Option(960, min=0, help="Search episodes per source (the job's default)."),
+    eval_starts: int = typer.Option(100, min=1, help="Held-out starts of the schedule-against-constant check."),
+    workers: int = typer.Option(2, min=1, help="Parallel search processes."),
+    scan_starts: int = typer.Option(16, min=1, help="Seeded starts per scale of the constant scan."),
+) -> None:
+    """Search every source's gain schedule for its own object (step 14's search), check it against the
+    object's best constant on held-out starts, and rewrite the manifest: the sources a new object's
+    search starts from (step 15)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from app.learning.seed_registry import DEFAULT_ROOT, build_schedules
+
+    with Progress(TextColumn("source schedules"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=console) as progress:
+        task = progress.add_task("schedules", total=None)
+        try:
+            manifest = build_schedules(root or DEFAULT_ROOT, episodes, eval_starts, workers, scan_starts,
+                                       on_done=lambda k, n, d: progress.update(task, completed=k, total=n))
+        except ValueError as exc:
+            fail(str(exc))
+    build = manifest["build"]["schedules"]
+    print_json({"sources": len(build["per_source"]), "wall_s": build["wall_s"],
+                "per_source": build["per_source"]})
+
+
 @seed_app.command("load")
 def seed_load(
     root: Path = typer.Option(None, help="Registry directory (default $REFIT_SEED_DIR, else the copy installed with "

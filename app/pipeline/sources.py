@@ -28,6 +28,9 @@ class SourceController:
     actor_digest: str | None
     critic_digest: str | None
     network: dict | None
+    #: the source's own searched gain schedule and its search record (stable limit, beats its constant)
+    schedule: dict | None = None
+    schedule_search: dict | None = None
 
 
 def load_object(db: Database, object_id: int) -> Assembly:
@@ -53,6 +56,8 @@ def load_controller(db: Database, controller_id: int) -> SourceController:
             actor_digest=c.actor_digest,
             critic_digest=c.critic_digest,
             network=(c.metrics or {}).get("network"),
+            schedule=(c.metrics or {}).get("schedule"),
+            schedule_search=(c.metrics or {}).get("schedule_search"),
         )
 
 

@@ -43,6 +43,8 @@ SHIPPED_LABEL = {"policy": "learned policy", "schedule": "gain schedule", "best_
 #: the search budget a job gets when it names none (docs/results.md, "Step 14": the budget curve's rule, fixed
 #: before the run, picks the smallest budget within 1 point of the largest's median gain: 960)
 DEFAULT_SCHEDULE_EPISODES = 960
+#: the search's budget when it starts from the sources' schedules (step 15, docs/results.md "Step 15")
+DEFAULT_WARM_SCHEDULE_EPISODES = 240
 NEEDS_SIMILARITY = ("wdpd", "most", "least")
 TEST_TRACE_POINTS = 400
 
@@ -273,13 +275,64 @@ def search_processes(ctx: PipelineContext) -> int:
     return max(1, int(n))
 
 
-def schedule_configs(params: dict[str, Any]):
-    """The constant scan's and the search's settings for a job's params (ScanConfig, ScheduleSearchConfig)."""
+def schedule_configs(params: dict[str, Any], warm: bool = False):
+    """The constant scan's and the search's settings for a job's params (ScanConfig, ScheduleSearchConfig);
+    without `schedule_episodes`, the default budget of a cold or a warm-started search."""
     from app.learning.schedule_search import ScanConfig, ScheduleSearchConfig
 
-    episodes = int(params.get("schedule_episodes", DEFAULT_SCHEDULE_EPISODES))
+    episodes = params.get("schedule_episodes")
+    if episodes is None:
+        episodes = DEFAULT_WARM_SCHEDULE_EPISODES if warm else DEFAULT_SCHEDULE_EPISODES
     return (ScanConfig(starts=int(params.get("scan_starts", ScanConfig.starts))),
-            ScheduleSearchConfig(episodes=episodes, seed=int(params.get("seed", 0))))
+            ScheduleSearchConfig(episodes=int(episodes), seed=int(params.get("seed", 0))))
+
+
+def schedule_sources(ctx: PipelineContext, job: JobView) -> list:
+    """The job's sources that carry a schedule of their own that beats their best constant (step 15),
+    as `SourceSchedule`s with their controller ids; empty for a cold search (`schedule_start` "cold", or
+    no such source). A source whose schedule does not beat its constant is no teacher unless
+    `schedule_start` is "sources"."""
+    from app.control.schedule import GainSchedule
+    from app.learning.schedule_transfer import SourceSchedule
+
+    start = job.params.get("schedule_start", "auto")
+    if job.kind == "train" or start == "cold":
+        return []
+    out = []
+    for cid in job.params.get("source_controller_ids") or []:
+        src = load_controller(ctx.db, int(cid))
+        meta = src.schedule_search or {}
+        if src.schedule is None or not meta.get("stable_limit"):
+            continue
+        if not meta.get("beats_best_constant") and start != "sources":
+            continue
+        out.append((int(cid), SourceSchedule(src.name, GainSchedule.from_dict(src.schedule), float(meta["stable_limit"]))))
+    return out
+
+
+def warm_start(job: JobView, sources: list, scan, cold_sigma: float) -> tuple[Any, float, dict]:
+    """The search's start and step size from the sources' schedules: their mixture in units of each
+    object's stable limit with Algorithm 1's W when the job ran it (else equal weights), and the spread
+    of their disagreement (`app.learning.schedule_transfer`)."""
+    from app.learning import schedule_transfer as tr
+    from app.learning.schedule_search import ParameterSpace
+
+    ids = [cid for cid, _ in sources]
+    schedules = [s for _, s in sources]
+    sim = job.result.get("similarity") or {}
+    sim_ids = [int(i) for i in sim.get("source_controller_ids", [])]
+    if sim.get("weights") and all(i in sim_ids for i in ids):
+        W = np.asarray([sim["weights"][sim_ids.index(i)] for i in ids], float)
+        kind = "similarity"
+    else:
+        W, kind = tr.equal_weights(len(ids)), "equal"
+    weights = tr.parameter_weights(W)
+    start = tr.mixture(schedules, weights, scan.bounds(), scan.stable_limit)
+    sigma0 = tr.spread(schedules, weights, ParameterSpace(scan.bounds()), scan.stable_limit, cold_sigma)
+    record = {"from": "sources", "weights": kind, "source_controller_ids": ids, "sources": [s.name for s in schedules],
+              "parameter_weights": weights.tolist(), "sigma0": sigma0, "schedule": start.to_dict(),
+              "cold_budget": DEFAULT_SCHEDULE_EPISODES}
+    return start, sigma0, record
 
 
 def schedule_runner(ctx: PipelineContext, job: JobView, assembly: dict, gains: dict):
@@ -298,8 +351,11 @@ def run_schedule(ctx: PipelineContext, job: JobView) -> None:
     """The constant scan and the schedule search (CMA-ES), resuming from the job's checkpoint."""
     from app.learning.schedule_search import constant_scan, search_schedule
 
+    from dataclasses import replace
+
     target = load_object(ctx.db, job.target_object_id)
-    scan_cfg, cfg = schedule_configs(job.params)
+    sources = schedule_sources(ctx, job)
+    scan_cfg, cfg = schedule_configs(job.params, warm=bool(sources))
     t0 = time.monotonic()
 
     def on_generation(done: int, total: int, record: dict) -> bool:
@@ -314,16 +370,30 @@ def run_schedule(ctx: PipelineContext, job: JobView) -> None:
 
     checkpoint = ctx.job_dir(job.id) / "schedule-checkpoint"
     with schedule_runner(ctx, job, target.to_dict(), job_gains(job).as_dict()) as run:
-        scan = None if (checkpoint / "schedule_search.json").is_file() else constant_scan(run, scan_cfg)
+        resuming = (checkpoint / "schedule_search.json").is_file()
+        scan = None if resuming else constant_scan(run, scan_cfg)
         jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="schedule", progress=progress("schedule", 0.2),
                        message="constant scan done" if scan else "resuming the schedule search")
-        res = search_schedule(run, cfg, scan_cfg, checkpoint_dir=checkpoint, on_generation=on_generation, scan=scan)
+        start, warm = None, None
+        if sources:
+            if scan is None:
+                from app.learning.schedule_search import CHECKPOINT, ScanResult
+
+                scan = ScanResult.from_dict(json.loads((checkpoint / CHECKPOINT).read_text())["scan"])
+            start, sigma0, warm = warm_start(job, sources, scan, cfg.sigma0)
+            cfg = replace(cfg, sigma0=sigma0)
+        res = search_schedule(run, cfg, scan_cfg, checkpoint_dir=checkpoint, on_generation=on_generation, scan=scan,
+                              start=start)
         fan_out = run.tally() if hasattr(run, "tally") else None  # only the cluster's runner has chunks
     out = res.to_dict()
     if fan_out is not None:
         out["fan_out"] = fan_out  # which workers ran the episodes (the cluster's chunks)
     out["config"] = cfg.to_dict()
-    out["searched"] = cfg.generations > 0  # a budget below one generation (48 episodes) searches nothing
+    out["start"] = warm or {"from": "best_constant"}
+    if warm is not None:
+        out["start"]["episodes_saved"] = max(0, DEFAULT_SCHEDULE_EPISODES - cfg.episodes)
+    # a budget below one generation (48 episodes) searches nothing; a warm start is a schedule even so
+    out["searched"] = cfg.generations > 0 or warm is not None
     set_result(ctx, job.id, "schedule", out)
     if fan_out is not None:  # the records are in the result now (housekeeping removes what a crash here leaves)
         from app.pipeline.schedule_fanout import forget

@@ -59,11 +59,24 @@ def _artefact(s: Session, store: ArtefactStore, path: Path) -> str:
     return put.digest
 
 
+def source_schedule_metrics(record: dict) -> dict:
+    """A source's own searched schedule (seed_registry.SCHEDULE_FILE) as controller metrics: `schedule`
+    (the GainSchedule, checked as `POST /controllers` checks it) and `schedule_search` (its object's
+    stable limit, which carries it to another object, and whether it beats its own best constant)."""
+    from app.control.schedule import GainSchedule
+
+    return {"schedule": GainSchedule.from_dict(record["schedule"]).to_dict(),
+            "schedule_search": {"stable_limit": record["scan"]["stable_limit"], "best_scale": record["scan"]["best_scale"],
+                                "vs_best_constant": record["vs_best_constant"],
+                                "beats_best_constant": record["beats_best_constant"], "search": record["search"]}}
+
+
 def register_seed(db: Database, store: ArtefactStore, root: str | Path | None = None) -> dict:
     """Verify the shipped manifest and register its objects and source controllers; returns counts."""
     import json
 
     from app.learning import seed_registry
+    from app.learning.seed_registry import SCHEDULE_FILE
     from app.presets import target_label
 
     root = Path(root) if root else default_seed_root()
@@ -84,13 +97,15 @@ def register_seed(db: Database, store: ArtefactStore, root: str | Path | None = 
                 continue
             critic = _artefact(s, store, d / "critic.safetensors")
             record = json.loads((d / "agent.json").read_text())
+            schedule = json.loads((d / SCHEDULE_FILE).read_text()) if SCHEDULE_FILE in entry["files"] else None
             s.flush()
             s.add(Controller(
                 object_id=obj.id, kind="source", name=f"{entry['name']} (seed)", gains=entry["gains"],
                 actor_digest=actor, critic_digest=critic,
                 metrics={"evaluation": entry.get("metrics", {}), "network": record["network"],
                          "seed": {"group": entry["group"], "label": entry["label"]},
-                         "final_return": entry.get("final_return")},
+                         "final_return": entry.get("final_return"),
+                         **(source_schedule_metrics(schedule) if schedule else {})},
             ))
             created["controllers"] += 1
         s.commit()

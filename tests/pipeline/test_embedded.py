@@ -107,6 +107,33 @@ def test_schedule_search_alone_ships_without_an_agent(embedded):
         assert runtime.policy([0.0] * 12).shape == (6,)
 
 
+def test_the_search_starts_from_the_sources_own_schedules(embedded):
+    """Step 15: the seed sources carry their own searched schedules; a job's search starts from their
+    mixture (equal weights where no Algorithm 1 ran), and `schedule_start: cold` from the best constant."""
+    with embedded.client(embedded.admin_key) as client:
+        target = client.post("/api/v1/objects", json=preset("A", 5).assembly.to_dict()).raise_for_status().json()
+        sources = [c for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
+                   if c["name"].startswith("A")]
+        assert all(c["metrics"]["schedule_search"]["beats_best_constant"] for c in sources)
+        results = {}
+        for start in ("auto", "cold"):
+            job = client.post("/api/v1/reconfigurations", json={
+                "target_object_id": target["id"], "source_controller_ids": [c["id"] for c in sources], "method": "schedule",
+                "schedule_episodes": 0, "scan_starts": 1, "eval_starts": 2, "schedule_start": start}).raise_for_status().json()
+            done = wait_for(client, job["id"], logs=embedded.diagnostics)
+            assert done["state"] == "succeeded", done
+            results[start] = done["result"]
+        warm = results["auto"]["schedule"]
+        assert warm["start"]["from"] == "sources" and warm["start"]["weights"] == "equal"
+        assert warm["start"]["sources"] == [c["name"] for c in sources] and warm["start"]["episodes_saved"] == 960
+        # no search episodes: what ships as the schedule is the mixture itself (zero-shot)
+        assert warm["searched"] and warm["schedule"] == warm["start"]["schedule"]
+        assert "schedule" in results["auto"]["evaluation"]["baselines"]
+        cold = results["cold"]["schedule"]
+        assert cold["start"] == {"from": "best_constant"} and not cold["searched"]
+        assert "schedule" not in results["cold"]["evaluation"]["baselines"]
+
+
 def test_train_a_source_controller_as_a_job(embedded):
     """POST /controllers/{id}/train: DDPG for the controller's own object; the agent is attached to it."""
     with embedded.client(embedded.admin_key) as client:
