@@ -23,7 +23,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from app.cad import CadError
+from app.cad import CadError, sections
 from app.cad.recognise import recentre, recognise
 
 WALL_ANGLE_TOL_DEG = 0.5
@@ -226,6 +226,31 @@ def _slice(mesh_local, heights: np.ndarray, filename: str) -> list[Polygon]:
     return out
 
 
+def _shoulders(local, cap: np.ndarray, lo: float, hi: float) -> list[float]:
+    """Heights [mm from the bottom] of the cap faces that lie between the part's ends: shoulders, where a
+    change of area is a step rather than a taper."""
+    z = local.triangles_center[cap, 2]
+    eps = 1e-6 * (hi - lo)
+    return sorted({round(float(h - lo), 3) for h in z[(z > lo + eps) & (z < hi - eps)]})
+
+
+def _off_axis_change(local, bad: np.ndarray, lo: float, hi: float, shoulders: list[float], filename: str) -> str:
+    """What the faces off the axis do to the section (a taper, a twist, a shear, a chamfered end), from two
+    sections cut near the ends of the band of heights those faces occupy (`sections.describe`)."""
+    z = local.triangles[bad][:, :, 2]
+    quarter = (hi - lo) / 4
+    low, high = z.max(axis=1) <= lo + quarter, z.min(axis=1) >= hi - quarter
+    end = None if not np.all(low | high) else "both" if low.any() and high.any() else "bottom" if low.any() else "top"
+    band = z[low] if end in ("bottom", "both") else z[high] if end == "top" else z
+    b0, b1 = float(band.min()), float(band.max())
+    heights = np.array([b0 + (b1 - b0) / (2 * SLICES), b1 - (b1 - b0) / (2 * SLICES)])
+    try:
+        lower, upper = _slice(local, heights, filename)
+    except CadError as exc:  # a section there has no outline or several: say so rather than guess
+        return exc.errors[0].reason.removeprefix(f"{filename}: ")
+    return sections.describe(sections.compare(lower, upper, heights[0] - lo, heights[1] - lo), shoulders=shoulders, end=end)
+
+
 def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None, axis_opt: str | None,
                       axis_name: str = "--axis") -> tuple[dict[str, Any], dict[str, Any]]:
     """(section dict, report) of a columnar mesh part, or CadError; `axis_name` is how a refusal names
@@ -244,6 +269,8 @@ def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None,
     wall, cap = _face_classes(local, np.array([0.0, 0.0, 1.0]))
     bad = ~(wall | cap)
     axis_txt = ", ".join(f"{x:.4g}" for x in frame[2])
+    must = f"a peg must have the same section at every height (export the plain prism; set {axis_name} if the insertion axis is another direction)"
+    shoulders = _shoulders(local, cap, lo, hi)
     if bad.any():
         tilt = np.degrees(np.arcsin(np.clip(np.abs(local.face_normals[bad, 2]), 0, 1)))
         k = int(np.argmax(np.minimum(tilt, 90 - tilt)))
@@ -253,8 +280,7 @@ def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None,
             "file",
             f"{filename}: not columnar along the axis ({axis_txt}): {int(bad.sum())} faces are neither walls nor caps, "
             f"up to {dev:.3g} degrees off (tolerance {WALL_ANGLE_TOL_DEG} degrees), the worst {_where(p)}; "
-            "a tapered, twisted or stepped part, or one with chamfered, rounded or slanted ends, has no constant "
-            f"section (export the plain prism; set {axis_name} if the insertion axis is another direction)",
+            f"{_off_axis_change(local, bad, lo, hi, shoulders, filename)}; {must}",
         )
     heights = lo + extent * (np.arange(SLICES) + 0.5) / SLICES
     slices = _slice(local, heights, filename)
@@ -264,11 +290,12 @@ def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None,
         dev = float(shapely.symmetric_difference(s, mid).area / mid.area)
         deviations.append(dev)
         if dev > SECTION_TOL:
-            what = "its area changes (tapered)" if abs(s.area / mid.area - 1) > SECTION_TOL / 2 else "its outline turns or shifts (twisted or sheared)"
+            pair = sorted([(h - lo, s), (heights[SLICES // 2] - lo, mid)], key=lambda x: x[0])
+            change = sections.compare(pair[0][1], pair[1][1], pair[0][0], pair[1][0])
             raise CadError(
                 "file",
                 f"{filename}: the section at {h - lo:.3g} mm along the axis differs from the one at mid-height by "
-                f"{dev:.2%} of its area (tolerance {SECTION_TOL:.1%}): {what}",
+                f"{dev:.2%} of its area (tolerance {SECTION_TOL:.1%}): {sections.describe(change, shoulders=shoulders)}; {must}",
             )
     holes = len(mid.interiors)
     outer = Polygon(mid.exterior)

@@ -1,4 +1,5 @@
-"""CAD files made in the tests: extruded outlines (trimesh), lofts with a taper or twist, DXF drawings (ezdxf)."""
+"""CAD files made in the tests: extruded outlines, cones, revolved profiles and lofts with a taper, twist or
+shear (trimesh), DXF drawings (ezdxf), STEP prisms."""
 
 from __future__ import annotations
 
@@ -19,6 +20,16 @@ def extrude(outline, height: float) -> trimesh.Trimesh:
 
 def cylinder(radius=5.0, height=20.0, sections=64) -> trimesh.Trimesh:
     return trimesh.creation.cylinder(radius=radius, height=height, sections=sections)
+
+
+def cone(radius=6.0, height=20.0, sections=64) -> trimesh.Trimesh:
+    """A cone with its base on z = 0 and its apex at z = `height`."""
+    return trimesh.creation.cone(radius=radius, height=height, sections=sections)
+
+
+def revolved(profile, sections=64) -> trimesh.Trimesh:
+    """A solid of revolution about z from a profile of (radius, z) points [mm], axis points included."""
+    return trimesh.creation.revolve(np.asarray(profile, float), sections=sections)
 
 
 def loft(bottom, top, height: float) -> trimesh.Trimesh:

@@ -1,9 +1,11 @@
 """CAD import (step 11): columnar meshes and DXF outlines give the closed-form shape scales within 2 %;
-tapered, twisted, open and non-mesh files are refused with the file and the reason."""
+tapered, stepped, chamfered, twisted, sheared, open and non-mesh files are refused with the file and a
+reason that names what is wrong (a taper, a step, a twist, a shear) and where."""
 
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from app.cad import CadError, ImportOptions, import_cad
 from app.control.fpm import shape_scales
 from app.control.geometry import GeometryError, parse_assembly_object
 
-from .parts import HEXAGON, L_SHAPE, cylinder, dxf_bytes, export, extrude, loft, ring, rotated, step_prism
+from .parts import HEXAGON, L_SHAPE, cone, cylinder, dxf_bytes, export, extrude, loft, revolved, ring, rotated, step_prism
 
 SCALES = ("x", "y", "z", "alpha", "beta")
 
@@ -95,22 +97,63 @@ def refusal(data: bytes, filename: str, **options) -> tuple[str, str]:
     return err.field, err.reason
 
 
+def _number(pattern: str, reason: str) -> float:
+    m = re.search(pattern, reason)
+    assert m, (pattern, reason)
+    return float(m.group(1))
+
+
 def test_a_tapered_part_is_refused_with_where():
     field, reason = refusal(export(loft(ring(5.0), ring(4.8), 20.0), "stl"), "taper.stl")
     assert field == "file" and "not columnar" in reason and "taper.stl" in reason and "near (" in reason
+    # named, and measured between the sections cut 1/14 of the length from each end
+    assert "a taper; a peg must have the same section at every height" in reason and "twist" not in reason, reason
+    assert "from 1.43 to 18.6 mm along the axis" in reason, reason
+    r_low, r_high = 5.0 - 0.2 / 14, 5.0 - 0.2 * 13 / 14  # the frustum's radius there
+    assert _number(r"area shrinks by ([0-9.]+) %", reason) == pytest.approx(100 * (1 - (r_high / r_low) ** 2), abs=0.01)
     # the axis option as the asking front end spells it: the CLI's flag, the API's form field
     assert "set --axis if" in reason
     assert "set `axis` if" in refusal(export(loft(ring(5.0), ring(4.8), 20.0), "stl"), "taper.stl", front_end="api")[1]
 
 
-def test_a_twisted_part_is_refused():
+def test_a_cone_is_a_taper_and_a_twisted_prism_a_twist():
+    # the two got the same generic reason before ("a tapered, twisted or stepped part, ...")
+    _, taper = refusal(export(cone(6.0, 20.0), "stl"), "cone.stl")
+    assert "a taper" in taper and "twist" not in taper, taper
+    assert _number(r"area shrinks by ([0-9.]+) %", taper) == pytest.approx(100 * (1 - (1 / 13) ** 2), abs=0.1)  # r(z) = 6 (1 - z/20)
     hexagon = np.asarray(HEXAGON)
-    field, reason = refusal(export(loft(hexagon, rotated(hexagon, 10.0), 20.0), "stl"), "twist.stl")
-    assert field == "file" and "not columnar" in reason and "(0, 0, 1)" in reason
+    _, twist = refusal(export(loft(hexagon, rotated(hexagon, 10.0), 20.0), "stl"), "twist.stl")
+    assert "not columnar" in twist and "(0, 0, 1)" in twist
+    assert "a twist" in twist and "taper" not in twist and "shear" not in twist, twist
+    assert 0 < _number(r"turns by ([0-9.]+) degrees", twist) <= 10.0  # the loft turns 10 degrees end to end
 
 
-def test_a_finely_twisted_part_is_refused_by_its_sections():
-    # 40 layers turning 0.5 degrees each: every wall face is within the angle tolerance, the sections are not
+def test_a_sheared_prism_is_a_shear():
+    hexagon = np.asarray(HEXAGON)
+    _, reason = refusal(export(loft(hexagon, hexagon + [2.0, 0.0], 20.0), "stl"), "oblique.stl")
+    assert "a shear" in reason and "twist" not in reason and "taper" not in reason, reason
+    # 2 mm over 20 mm: 0.1 mm per mm, measured over the 17.1 mm between the two sections
+    assert _number(r"moves sideways by ([0-9.]+) mm", reason) == pytest.approx(0.1 * 20 * 12 / 14, rel=1e-2)
+    assert _number(r"\(([0-9.]+) degrees off the axis\)", reason) == pytest.approx(math.degrees(math.atan(0.1)), rel=1e-2)
+
+
+def test_a_stepped_part_and_a_chamfered_end_are_named_with_where():
+    _, step = refusal(export(revolved([(0, 0), (5, 0), (5, 10), (4, 10), (4, 20), (0, 20)]), "stl"), "stepped.stl")
+    assert "a step (a shoulder at 10 mm along the axis)" in step and "taper" not in step, step
+    _, chamfer = refusal(export(revolved([(0, 0), (4, 0), (5, 1), (5, 20), (0, 20)]), "stl"), "chamfer.stl")
+    assert "a chamfered, rounded or slanted end (at the bottom end)" in chamfer and "area grows" in chamfer, chamfer
+    _, both = refusal(export(revolved([(0, 0), (4, 0), (5, 1), (5, 19), (4, 20), (0, 20)]), "stl"), "chamfers.stl")
+    assert "(at both ends)" in both, both
+
+
+def test_a_finely_tapered_part_is_refused_by_its_sections_as_a_taper():
+    # 5 mm to 4.95 mm over 20 mm: 0.14 degrees, within the wall tolerance; the sections are not
+    field, reason = refusal(export(loft(ring(5.0), ring(4.95), 20.0), "stl"), "fine-taper.stl")
+    assert "not columnar" not in reason and "differs from the one at mid-height" in reason and "a taper" in reason, reason
+
+
+def test_a_finely_twisted_part_is_refused_as_a_twist():
+    # 40 layers turning 0.5 degrees each
     hexagon = np.asarray(HEXAGON)
     import trimesh
 
@@ -126,7 +169,11 @@ def test_a_finely_twisted_part_is_refused_by_its_sections():
     mesh.remove_unreferenced_vertices()
     assert mesh.is_watertight
     field, reason = refusal(export(mesh, "stl"), "fine-twist.stl")
-    assert field == "file" and ("twisted" in reason or "not columnar" in reason), reason
+    # (the layers' split quads tilt their triangles up to 4 degrees: the face test refuses it first)
+    assert field == "file" and "a twist" in reason and "taper" not in reason, reason
+    # the part turns 1 degree per mm: the turn named is the distance between the two sections named
+    lower, upper = map(float, re.search(r"from ([0-9.]+) to ([0-9.]+) mm along the axis", reason).groups())
+    assert _number(r"turns by ([0-9.]+) degrees", reason) == pytest.approx(upper - lower, abs=0.3)
 
 
 def test_an_open_mesh_is_refused():
