@@ -110,7 +110,24 @@ def _evaluate(env_fn, schedule: GainSchedule) -> float:
     return float(evaluate_policy(env_fn, schedule.action, EVAL_STARTS)["mean_return"])
 
 
-def _cold(name: str, run, scan: ScanResult, env_fn, seed: int) -> dict:
+def _recorded_cold(target_name: str, seed: int) -> dict | None:
+    """A cold search recorded by step 14's experiments with the same code, scan and evaluation starts
+    (seed 0 of every preset and outside shape: docs/results/schedule_objects_960*.json; rerunning one
+    reproduced it to the last digit, X-hexagon -19.92)."""
+    if seed != 0:
+        return None
+    for f in sorted(RESULTS.glob("schedule_objects_960*.json")):
+        for o in json.loads(f.read_text())["objects"]:
+            if o["object"] == target_name:
+                return {"cold_return": o["schedule"]["mean_return"], "cold_schedule": o["schedule_parameters"],
+                        "cold_from": f.name}
+    return None
+
+
+def _cold(name: str, run, scan: ScanResult, env_fn, seed: int, target_name: str) -> dict:
+    recorded = _recorded_cold(target_name, seed)
+    if recorded is not None and name != "A5":
+        return recorded
     if name == "A5":
         budget = json.loads((RESULTS / "schedule_budget.json").read_text())
         point = next(p for p in budget["runs"][seed]["points"] if p["episodes"] == COLD_BUDGET)
@@ -180,7 +197,7 @@ def measure(name: str, seeds: int, scan_cfg: ScanConfig = ScanConfig()) -> dict:
             start = tr.mixture(sources, W, bounds, limit)
             sigma = tr.spread(sources, W, space, limit, cold_sigma)
             zero_etcl = tr.mixture(sources, W, ScheduleBounds(scale_min=0.05, scale_max=1.0), unit="etcl")
-            cold = _cold(name, run, scan, env_fn, seed)
+            cold = _cold(name, run, scan, env_fn, seed, target["name"])
             warm = _warm(run, scan, env_fn, seed, start, sigma, cold["cold_return"])
             warm_eq = _warm(run, scan, env_fn, seed, equal_start, equal_sigma, cold["cold_return"])
             total = sims[seed]["total_sim"]
