@@ -224,6 +224,7 @@ def write(args, schedules: dict, runs: list[dict]) -> dict:
             "budgets": args.budgets, "decision_budget": args.budgets[0], "eval_starts": args.eval_starts,
             "seeds": list(range(args.seeds)), "schedule_sources": {t: SCHEDULE_SOURCES[t] for t in args.targets},
             "load_average_at_start": args.load_at_start, "processes": args.processes, "wall_s": time.time() - args.t0,
+            "resumed_runs": args.resumed_runs,
             "decision": decision(summary, args.budgets[0], args.seeds), "summary": summary,
             "schedules": schedules, "runs": sorted(runs, key=lambda r: (r["target"], r["seed"], r["budget"]))}
     out = Path(args.out)
@@ -236,6 +237,25 @@ def write(args, schedules: dict, runs: list[dict]) -> dict:
     return data
 
 
+def resumed(args) -> tuple[dict, list[dict]]:
+    """The schedules and runs of an earlier run of the same measurement (`--out`, same starts, seeds and
+    budgets), so that an interrupted run goes on where it was: each record is what a run from scratch
+    would compute (every run is seeded, one thread), and a run's next budget continues its checkpoint."""
+    out = Path(args.out)
+    if not out.is_file():
+        return {}, []
+    old = json.loads(out.read_text())
+    if (old["budgets"], old["eval_starts"], old["seeds"]) != (args.budgets, args.eval_starts, list(range(args.seeds))):
+        raise SystemExit(f"{out}: made with other budgets, starts or seeds; remove it or drop --resume")
+    runs = [r for r in old["runs"] if r["target"] in args.targets]
+    for r in runs:  # a run's next budget needs its checkpoint at the last budget recorded
+        last = max(q["budget"] for q in runs if (q["target"], q["seed"]) == (r["target"], r["seed"]))
+        if r["budget"] == last and last < args.budgets[-1] and not checkpoint_dir(r["target"], r["seed"]).is_dir():
+            raise SystemExit(f"{checkpoint_dir(r['target'], r['seed'])}: missing, cannot continue {r['target']} seed {r['seed']}")
+    args.resumed_runs = sorted(f"{r['target']}-seed{r['seed']}@{r['budget']}" for r in runs)
+    return {t: v for t, v in old["schedules"].items() if t in args.targets}, runs
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--targets", nargs="*", default=["A5", "B5"], choices=sorted(SCHEDULE_SOURCES))
@@ -245,15 +265,16 @@ def main() -> None:
     ap.add_argument("--eval-starts", type=int, default=100)
     ap.add_argument("--processes", type=int, default=1)
     ap.add_argument("--out", default=str(RESULTS / "residual_ddpg.json"))
+    ap.add_argument("--resume", action="store_true", help="keep the schedules and runs already in --out")
     args = ap.parse_args()
+    args.resumed_runs = []
     if args.budgets != sorted(set(args.budgets)):
         ap.error("--budgets: increasing, no repeats")
     args.load_at_start, args.t0 = [round(v, 2) for v in os.getloadavg()], time.time()
     total = args.budgets[-1]
     import multiprocessing
 
-    schedules: dict = {}
-    runs: list[dict] = []
+    schedules, runs = resumed(args) if args.resume else ({}, [])
     with ProcessPoolExecutor(args.processes, mp_context=multiprocessing.get_context("spawn")) as pool:
         def submit_training(target: str, seed: int, k: int):
             fut = pool.submit(train_and_evaluate, target, seed, args.budgets[k], total, args.eval_starts, k == 0)
@@ -261,10 +282,16 @@ def main() -> None:
 
         # the schedules first (short), then every run's first budget (B5's slower episodes interleaved with
         # A5's); a run's next budget is queued when its last one is done, behind every first budget
-        jobs = {pool.submit(evaluate_schedule, t, args.eval_starts): ("schedule", t, None, None) for t in args.targets}
+        jobs = {pool.submit(evaluate_schedule, t, args.eval_starts): ("schedule", t, None, None)
+                for t in args.targets if t not in schedules}
+        done = {(r["target"], r["seed"]): args.budgets.index(r["budget"]) for r in runs}  # the last budget run
         for s in range(args.seeds):
             for t in args.targets:
-                submit_training(t, s, 0)
+                if (t, s) not in done:
+                    submit_training(t, s, 0)
+        for (t, s), k in sorted(done.items()):
+            if k + 1 < len(args.budgets):
+                submit_training(t, s, k + 1)
         while jobs:
             fut = next(as_completed(jobs))
             kind, target, seed, k = jobs.pop(fut)
@@ -280,6 +307,8 @@ def main() -> None:
                     submit_training(target, seed, k + 1)
             if len(schedules) == len(args.targets):
                 data = write(args, {t: schedules[t] for t in args.targets}, runs)
+    if not jobs and len(schedules) == len(args.targets):
+        data = write(args, {t: schedules[t] for t in args.targets}, runs)
     for target, s in data["summary"].items():
         for budget, b in s["budgets"].items():
             print(f"{target} at {budget} episodes: schedule {s['schedule_return']:.2f}, residual - schedule "
