@@ -41,6 +41,8 @@ class Plant:
         self._ramp_rate = 1.0 / self._ramp_time
         self._state_size = mujoco.mj_stateSize(self.model, _STATE)
         self._peg = scene.peg_body
+        # the contact on the peg arrives on the peg body and on its welded sector bodies
+        self._peg_bodies = [int(b) for b in scene.peg_bodies]
         self._depth = scene.depth_m
         self._root = int(self.model.body_rootid[self._peg])
 
@@ -123,7 +125,9 @@ class Plant:
         )
         c = d.subtree_com[self._root].tolist()
         r = (c[0] - a[0], c[1] - a[1], c[2] - a[2])
-        t = d.cfrc_ext[self._peg].tolist()  # [torque about c, force]
+        # [torque about c, force]; every body's is about the same point c, so they add
+        ext = d.cfrc_ext
+        t = ext[self._peg].tolist() if len(self._peg_bodies) == 1 else ext[self._peg_bodies].sum(axis=0).tolist()
         f = t[3:]
         w = np.array(
             [

@@ -9,7 +9,8 @@ What is built, in the hole frame {H} (origin on the nominal hole axis at the top
   edge merged; a box when both its ends are convex corners), then the constrained Delaunay
   triangulation of the rest, each triangle extruded to a prism. The chamfer is one convex wedge
   per hole edge (45 degrees, `chamfer_mm` wide and deep); a floor box closes the hole
-  `floor_gap_mm` below the full insertion depth L.
+  `floor_gap_mm` below the full insertion depth L. The walls' pieces beyond the band are drawn but
+  do not collide (`hidden_block_collides`): no element can reach them.
 - The peg: distributed contact elements on its side surface, spheres whose outermost point lies on
   the surface, at `rows` heights over the bottom L of the peg and spaced along the outline (at most
   `max_element_mm` apart, one edge's elements all share its normal). Each one's normal stiffness is
@@ -81,6 +82,17 @@ class SceneConfig:
     band_mm: float = 2.0
     #: margin of the outer square beyond the chamfer [mm]
     block_margin_mm: float = 3.0
+    #: the wall layer's pieces outside the band lie behind its 2 mm and under the top layer, where no
+    #: element can reach (penetrations are micrometres): they are drawn but do not collide, which spares
+    #: MuJoCo's midphase their long triangles, whose boxes reach over the hole. True: they collide, as
+    #: they did before (docs/benchmarks.md, step 14)
+    hidden_block_collides: bool = False
+    #: the tip ring in a body of its own and/or the side elements in `contact_sectors` bodies (runs of
+    #: columns along the outline), welded to the peg (no joint, no mass, the same dynamics), so that
+    #: MuJoCo's midphase walks smaller trees; measured, neither pays on every shape, so both are off
+    #: (docs/benchmarks.md, step 14)
+    tip_ring_body: bool = False
+    contact_sectors: int = 1
     #: peg length above the hole depth L, up to the sensor [mm]
     peg_extra_length_mm: float = 10.0
     #: peg density [kg/m^3] (steel)
@@ -450,8 +462,9 @@ def _mitre_hole_block(outline: np.ndarray, c: float, z_floor: float, cfg: SceneC
             else:
                 quad = np.array([inner[i], inner[j], band[j], band[i]])
                 add_mesh(part, f"{layer}band{i}", _prism(quad, z0, z1), bit, "0.6 0.6 0.65 1")
+        rest_bit = bit if layer == "top" or cfg.hidden_block_collides else 0
         for i, tri in enumerate(triangulate(square, band)):
-            add_mesh("block", f"{layer}{i}", _prism(tri, z0, z1), bit, "0.6 0.6 0.65 1")
+            add_mesh("block", f"{layer}{i}", _prism(tri, z0, z1), rest_bit, "0.6 0.6 0.65 1")
     nv = len(hole)
     for i in range(nv):
         j = (i + 1) % nv
@@ -491,9 +504,10 @@ def _buffer_hole_block(outline: np.ndarray, c: float, z_floor: float, cfg: Scene
         ("top", top_poly, zc, 0.0, BIT_TOP, "entrance"),
     ):
         band = bands[layer]
-        for name, region, where in ((f"{layer}band", band.difference(inner), part), (layer, square.difference(band), "block")):
+        rest_bit = bit if layer == "top" or cfg.hidden_block_collides else 0  # see SceneConfig
+        for name, region, where, conaff in ((f"{layer}band", band.difference(inner), part, bit), (layer, square.difference(band), "block", rest_bit)):
             for i, tri in enumerate(_triangles(region)):
-                block.add_mesh(where, f"{name}{i}", _prism(tri, z0, z1), bit, grey)
+                block.add_mesh(where, f"{name}{i}", _prism(tri, z0, z1), conaff, grey)
     ring = hole_poly.exterior
     for i, tri in enumerate(_triangles(top_poly.difference(hole_poly))):
         rise = np.clip(shapely.distance(ring, shapely.points(tri)) / w_c, 0.0, 1.0) * w_c * 1e-3
@@ -538,6 +552,7 @@ class Scene:
     element_geoms: np.ndarray  # geom ids of the elements (same order as `elements`)
     hole_geoms: int
     peg_body: int
+    peg_bodies: np.ndarray  # the peg and the element bodies welded to it (their contact is the peg's)
     robot_body: int
     peg_mass_kg: float
     peg_com_to_tip_m: float
@@ -568,6 +583,20 @@ def build_scene(asm: Assembly, cfg: SceneConfig | None = None, control_period_s:
 
     # peg: mass properties of a steel prism from the tip (z = 0) to the sensor (z = peg length)
     elements = make_elements(outline, asm, cfg)
+    # the bodies that carry the elements: the peg's own, then welded children (tip ring, side sectors)
+    n_columns = int(elements.column.max()) + 1
+    sectors = max(1, min(cfg.contact_sectors, n_columns))
+    sector = (elements.column * sectors) // n_columns  # contiguous runs of columns
+    in_peg = np.zeros(len(elements.radius), bool)
+    children: list[tuple[str, np.ndarray]] = []
+    if sectors == 1:
+        in_peg |= ~elements.is_tip
+    else:
+        children += [(f"side{i}", np.flatnonzero(~elements.is_tip & (sector == i))) for i in range(sectors)]
+    if cfg.tip_ring_body:
+        children.append(("tip", np.flatnonzero(elements.is_tip)))
+    else:
+        in_peg |= elements.is_tip
     peg_len = (big_l_mm + cfg.peg_extra_length_mm) * 1e-3
     area = Polygon(outline).area * 1e-6
     mass = cfg.peg_density * area * peg_len
@@ -578,7 +607,7 @@ def build_scene(asm: Assembly, cfg: SceneConfig | None = None, control_period_s:
     izz = rho_h * (jxx + jyy)
     ixy = -rho_h * jxy
     d_imp = cfg.contact_impedance
-    elem_xml = []
+    elem_xml: list[str] = []
     for k in range(len(elements.radius)):
         ctype = BIT_TOP if elements.is_tip[k] else (BIT_WALL | BIT_TOP)
         # the sphere's frame is turned so that its x axis is the outward normal: MuJoCo's box test
@@ -589,6 +618,14 @@ def build_scene(asm: Assembly, cfg: SceneConfig | None = None, control_period_s:
             f'quat="{_f(math.cos(half_angle))} 0 0 {_f(math.sin(half_angle))}" '
             f'contype="{ctype}" conaffinity="0" rgba="0.2 0.4 0.8 1"/>'
         )
+    # a body without joints is welded to its parent; the children carry no mass (the peg body has all
+    # of it) and have the peg's centre of mass, so that MuJoCo's inverse weight of each (the
+    # calibration's w below) is the peg's
+    peg_elements_xml = "".join(elem_xml[k] for k in np.flatnonzero(in_peg)) + "".join(
+        f'<body name="{name}"><inertial pos="0 0 {_f(peg_len / 2)}" mass="0" diaginertia="0 0 0"/>'
+        + "".join(elem_xml[k] for k in mine) + "</body>"
+        for name, mine in children
+    )
     kt, kr = cfg.robot_stiffness_n_per_m, cfg.robot_stiffness_nm_per_rad
     m_tot = cfg.robot_mass_kg + mass
     i_tot = cfg.robot_inertia_kgm2 + max(ixx, iyy) + mass * (peg_len / 2) ** 2
@@ -630,7 +667,7 @@ def build_scene(asm: Assembly, cfg: SceneConfig | None = None, control_period_s:
       <body name="peg" pos="0 0 0">
         <inertial pos="0 0 {_f(peg_len / 2)}" mass="{_f(mass)}" fullinertia="{_vec([ixx, iyy, izz, ixy, 0, 0])}"/>
         <site name="sensor" pos="0 0 {_f(peg_len)}" size="0.002"/>
-        {''.join(elem_xml)}
+        {peg_elements_xml}
       </body>
     </body>
   </worldbody>
@@ -644,10 +681,13 @@ def build_scene(asm: Assembly, cfg: SceneConfig | None = None, control_period_s:
         raise SceneError(f"MuJoCo refused the generated scene: {exc}") from None
     peg = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "peg")
     robot = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "robot")
-    geom_ids = np.flatnonzero(model.geom_bodyid == peg)  # in the order of `elements`
-    # calibrate: force per metre of penetration = stiffness / ((1 - d) * w)
+    peg_bodies = np.array([peg] + [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name, _ in children])
+    geom_ids = np.empty(len(elements.radius), dtype=int)  # in the order of `elements`
+    for body, mine in zip(peg_bodies, [np.flatnonzero(in_peg)] + [m for _, m in children]):
+        geom_ids[mine] = model.body_geomadr[body] + np.arange(len(mine))  # a body's geoms, in the order written
+    # calibrate: force per metre of penetration = stiffness / ((1 - d) * w), w of the element's body
     w = float(model.body_invweight0[peg, 0])
-    scale = (1.0 - d_imp) * w
+    scale = (1.0 - d_imp) * model.body_invweight0[model.geom_bodyid[geom_ids], 0]
     model.geom_solref[geom_ids, 0] = -elements.stiffness * scale
     model.geom_solref[geom_ids, 1] = -elements.stiffness * cfg.contact_damping_s * scale
     return Scene(
@@ -662,6 +702,7 @@ def build_scene(asm: Assembly, cfg: SceneConfig | None = None, control_period_s:
         element_geoms=geom_ids,
         hole_geoms=hole_geoms,
         peg_body=peg,
+        peg_bodies=peg_bodies,
         robot_body=robot,
         peg_mass_kg=mass,
         peg_com_to_tip_m=peg_len / 2,
@@ -677,5 +718,6 @@ def build_scene(asm: Assembly, cfg: SceneConfig | None = None, control_period_s:
             "hole_construction": block.construction,
             "block_half_mm": half,
             "invweight": w,
+            "element_bodies": len(peg_bodies),
         },
     )
