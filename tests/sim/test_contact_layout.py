@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.control.geometry import parse_assembly_object
-from app.presets import preset
+from app.presets import all_presets, preset
 from app.sim.env import EnvConfig, PegInHoleEnv
 from app.sim.experiments import run_episode
 from app.sim.plant import Plant
@@ -18,6 +18,7 @@ from .test_tight_outlines import TIGHT
 
 BEFORE = SceneConfig(hidden_block_collides=True)  # the scene as it was
 ONE_BODY = SceneConfig()  # every element in the peg body
+PRESETS = {p.name: p.assembly for p in all_presets()}
 SPLIT = {"tip ring body": SceneConfig(tip_ring_body=True), "side sectors": SceneConfig(contact_sectors=4)}
 
 
@@ -82,11 +83,11 @@ def test_the_split_peg_reads_the_same_wrench_in_contact(label):
         assert len(touched) >= 2, (split, touched)  # the wrench was summed over several bodies
 
 
-@pytest.mark.parametrize("shape", ["A1", "B5", "figure-eight"])
+@pytest.mark.parametrize("shape", [p.name for p in all_presets()] + ["figure-eight"])
 def test_the_hidden_wall_pieces_are_never_touched(shape):
     # if an element ever touched a wall piece behind the band, the episode would differ once those
     # pieces stop colliding; it is the same, bit for bit (the figure-eight uses the buffer construction)
-    asm = parse_assembly_object(TIGHT[shape]) if shape in TIGHT else preset(shape[0], int(shape[1])).assembly
+    asm = parse_assembly_object(TIGHT[shape]) if shape in TIGHT else PRESETS[shape]
     out = []
     for cfg in (SceneConfig(hidden_block_collides=True), SceneConfig()):
         env = PegInHoleEnv(asm, config=EnvConfig(scene=cfg))
