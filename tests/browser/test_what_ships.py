@@ -2,7 +2,7 @@
 schedule and a learned policy, the job page, the controller page, the jobs list and the compare view
 name the same controller; the numbers are explained where they stand; the forms protect the user; the
 static files are compressed and cached and the first load is fast; no page overflows at 1400, 800 and
-390 px. One seeded server for the whole module."""
+390 px and nothing in a chart overlaps there. One seeded server for the whole module."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import httpx
 import pytest
 from playwright.sync_api import expect
 
-from browser.harness import open_page, screenshot, shown_value
+from browser.harness import chart_problems, open_page, screenshot, shown_value
 from browser.seed import SCHEDULE, SeededRegistry, seed_registry
 from servers import ApiServer
 
@@ -224,8 +224,11 @@ def _pages(s: SeededRegistry) -> list[tuple[str, str, str]]:
 
 @pytest.mark.parametrize("width", [1400, 800, 390])
 def test_no_page_overflows_and_wide_tables_say_they_scroll(browser, web_server, seeded, width):
-    """No page is wider than the window (wide tables scroll inside their box, with a cue), no two plots
-    overlap; a screenshot of each page at each width (test-artifacts/screenshots/)."""
+    """No page is wider than the window (wide tables and the heatmap scroll inside their box, with a
+    cue), no two plots overlap, and inside each plot no legend covers an axis title, a tick label or a
+    plot area, no panel's labels run into another panel, and the heatmap's values and intervals stay in
+    their cells (issue 23: at 800 px they spilled out, at 390 px the TCP panels overlapped); a
+    screenshot of each page at each width (test-artifacts/screenshots/)."""
     with open_page(browser, web_server, web_server.admin_key) as (page, log):
         page.set_viewport_size({"width": width, "height": 900})
         for name, fragment, ready in _pages(seeded):
@@ -234,11 +237,13 @@ def test_no_page_overflows_and_wide_tables_say_they_scroll(browser, web_server, 
             page.wait_for_load_state("networkidle")
             overflow = page.evaluate("document.documentElement.scrollWidth - document.documentElement.clientWidth")
             assert overflow <= 0, f"{name} is {overflow} px wider than a {width} px window"
-            # a table wider than its box shows the cue; one that fits does not
-            for box in page.locator(".scroll.cue").all():
+            problems = chart_problems(page)
+            assert not any(problems.values()), (name, width, problems)
+            # whatever is wider than its box scrolls with the cue; what fits shows none
+            for box in page.locator(".scroll").all():
                 more = box.evaluate("b => b.scrollWidth - b.clientWidth > 2")
                 cue = box.locator("xpath=following-sibling::p[contains(@class, 'scroll-cue')]")
-                assert cue.is_visible() == more, (name, width)
+                assert (cue.count() == 1 and cue.is_visible()) if more else (cue.count() == 0 or not cue.is_visible()), (name, width, box.get_attribute("id"))
             # plots do not overlap one another
             boxes = [b.bounding_box() for b in page.locator(".chart").all() if b.is_visible()]
             for i, a in enumerate(boxes):

@@ -19,13 +19,57 @@ export function loadPlotly() {
   return plotlyLoading;
 }
 
-/** Draw (or redraw, `Plotly.react`) `figure` into `div` once Plotly is loaded; a failure is said in the div. */
+/** Below this width [px] a figure with two panels side by side stacks them (their axis labels met). */
+export const NARROW_PX = 560;
+
+/**
+ * Draw (or redraw, `Plotly.react`) a figure into `div` once Plotly is loaded; a failure is said in the div.
+ * `figure` is a figure, or a function of the div's width [px] that returns one (a layout for narrow
+ * screens), drawn again when that width changes. A figure's `minPlotWidth` [px] is the least width of
+ * its plot area: the figure is then drawn wider than its box (a box that scrolls) rather than narrower.
+ * Each drawing ends with a bubbling `chart-drawn` event (a scroll box updates its cue on it).
+ */
 export function plot(div, figure) {
-  return loadPlotly().then((P) => P.react(div, figure.data, figure.layout, CONFIG))
-    .catch((e) => { div.textContent = e.message; div.classList.add("field-error"); });
+  const build = typeof figure === "function" ? figure : () => figure;
+  const draw = async (P) => {
+    const width = div.clientWidth;
+    const fig = build(width);
+    await P.react(div, fig.data, fig.layout, CONFIG);
+    const short = fig.minPlotWidth ? fig.minPlotWidth - div._fullLayout._size.w : 0;
+    if (short > 0.5) await P.relayout(div, { width: div._fullLayout.width + Math.ceil(short) });
+    div.dataset.drawnWidth = String(width);
+    div.dispatchEvent(new Event("chart-drawn", { bubbles: true }));
+  };
+  return loadPlotly().then(async (P) => {
+    await draw(P);
+    div.redraw = () => draw(P);
+    if (!div.widthObserver && (typeof figure === "function" || figure.minPlotWidth)) {
+      let pending = null;
+      div.widthObserver = new ResizeObserver(() => {
+        if (div.clientWidth === Number(div.dataset.drawnWidth)) return;
+        clearTimeout(pending);
+        pending = setTimeout(() => div.redraw(), 150);
+      });
+      div.widthObserver.observe(div);
+    }
+  }).catch((e) => { div.textContent = e.message; div.classList.add("field-error"); });
+}
+
+let measuring = null;
+/** Width [px] of `text` in the charts' font at `size` px, as a canvas measures it. */
+export function textWidth(text, size = FONT.size) {
+  const ctx = (measuring ||= document.createElement("canvas").getContext("2d"));
+  ctx.font = `${size}px ${FONT.family}`;
+  return ctx.measureText(text).width;
 }
 
 const base = (extra) => ({ font: FONT, margin: { l: 70, r: 20, t: 30, b: 50 }, paper_bgcolor: "#fff", plot_bgcolor: "#fff", ...extra });
+
+/** A horizontal legend above the plot area, where no axis title or tick label is: Plotly widens the top
+ *  margin to hold it however many rows it wraps into. Below the plot, at a fraction of its height, a
+ *  legend that wrapped on a narrow screen covered the x-axis title (and one placed in the container
+ *  covered the tick labels: Plotly makes no room for it there). */
+const LEGEND_ABOVE = { orientation: "h", x: 0, xanchor: "left", y: 1.02, yanchor: "bottom" };
 
 /** Row labels of the heatmap: source name and controller id (names alone may repeat). */
 export function sourceLabels(sim) {
@@ -51,7 +95,9 @@ export function intervalOf(sim, key, i, j) {
 }
 
 /** Fig. 7: one matrix (W by default) per source (rows) and action dimension (columns), its interval
- *  in the cell where recorded; every matrix and interval on hover. */
+ *  in the cell where recorded; every matrix and interval on hover. Each cell is at least as wide as
+ *  its longest line of text (`minPlotWidth`): on a narrow screen the heatmap scrolls, it does not
+ *  overprint its cells. */
 export function similarityHeatmap(sim, mode = "weights") {
   const spec = HEATMAP_MODES[mode] || HEATMAP_MODES.weights;
   const z = sim[mode] || sim.weights;
@@ -67,19 +113,23 @@ export function similarityHeatmap(sim, mode = "weights") {
     return `${name} = ${Number(v.toPrecision(4))}${iv ? ` [${Number(iv[0].toPrecision(4))}, ${Number(iv[1].toPrecision(4))}]` : ""}`;
   }).filter(Boolean).join("<br>")));
   const range = spec.zmin === undefined ? {} : { zmin: spec.zmin, zmax: spec.zmax };
+  const textSize = sim.intervals ? 10 : 12;
+  const longest = Math.max(...text.flat().flatMap((t) => t.split("<br>")).map((line) => textWidth(line, textSize)));
+  const gap = 2;
   return {
+    minPlotWidth: sim.dimensions.length * (longest + 8 + gap),
     data: [{
       type: "heatmap", z, x: sim.dimensions, y: sourceLabels(sim), text, customdata: hover, meta: mode,
-      colorscale: "YlGnBu", reversescale: true, ...range, xgap: 2, ygap: 2,
-      texttemplate: "%{text}", textfont: { size: sim.intervals ? 10 : 12 },
+      colorscale: "YlGnBu", reversescale: true, ...range, xgap: gap, ygap: gap,
+      texttemplate: "%{text}", textfont: { size: textSize },
       hovertemplate: "source %{y}<br>dimension %{x}<br>%{customdata}<extra></extra>",
-      colorbar: { title: { text: spec.label } },
+      colorbar: { title: { text: spec.label }, thickness: 14, xpad: 6 },  // thin: at 800 px the heatmap fits its box
     }],
     layout: base({
       height: 120 + 48 * sim.sources.length,
       xaxis: { title: { text: "action dimension" }, tickvals: sim.dimensions, ticktext: sim.dimensions.map((d) => DIM_LABEL[d] || d), side: "bottom" },
       yaxis: { title: { text: "source" }, autorange: "reversed", automargin: true },
-      margin: { l: 20, r: 20, t: 20, b: 50 },
+      margin: { l: 20, r: 10, t: 20, b: 50 },
     }),
   };
 }
@@ -103,9 +153,10 @@ export function movingAverage(values, window = 10) {
  * Fig. 8 for any number of runs: per run the raw return per episode (faint), its trailing mean over
  * `window` episodes (bold) and the evaluation's mean return over the seeded starts as a point after
  * the last episode; `lines` are horizontal references (the constant-gain baselines' evaluation).
- * Each trace's `meta` says {run, role} (raw, smoothed, evaluation, reference).
+ * Each trace's `meta` says {run, role} (raw, smoothed, evaluation, reference). Narrower than
+ * `NARROW_PX` (`width`), the legend wraps into rows above the plot and the figure is taller by as much.
  */
-export function returnCurves(runs, { window = 10, lines = [], warmup = null, height = 360 } = {}) {
+export function returnCurves(runs, { window = 10, lines = [], warmup = null, width = 800, height = width < NARROW_PX ? 460 : 360 } = {}) {
   const data = [];
   runs.forEach((run, k) => {
     const color = run.color || PALETTE[k % PALETTE.length];
@@ -126,7 +177,7 @@ export function returnCurves(runs, { window = 10, lines = [], warmup = null, hei
     line: { color: l.color || ["#555", "#999"][k % 2], width: 1.5, dash: "dot" }, hovertemplate: `${l.name}: %{y:.4g}<extra></extra>`, meta: { run: l.name, role: "reference" } }));
   const shapes = warmup ? [{ type: "line", xref: "x", yref: "paper", x0: warmup + 0.5, x1: warmup + 0.5, y0: 0, y1: 1, line: { color: "#888", dash: "dash", width: 1 } }] : [];
   const annotations = warmup ? [{ x: warmup + 0.5, y: 1, yref: "paper", text: "end of warm-up", showarrow: false, xanchor: "left", yanchor: "top", font: { size: 11, color: "#666" } }] : [];
-  return { data, layout: base({ height, xaxis: { title: { text: "episode" } }, yaxis: { title: { text: "return" } }, shapes, annotations, legend: { orientation: "h", y: -0.2 }, margin: { l: 70, r: 20, t: 20, b: 80 } }) };
+  return { data, layout: base({ height, xaxis: { title: { text: "episode" } }, yaxis: { title: { text: "return" } }, shapes, annotations, legend: LEGEND_ABOVE, margin: { l: 70, r: 20, t: 10, b: 50 } }) };
 }
 
 const PANEL_COLORS = {
@@ -172,17 +223,23 @@ export function testingView(ep) {
   return { data, layout };
 }
 
-/** Fig. 10: the TCP path in {W}, as its x-z and y-z projections in mm (2-D: no WebGL needed). */
-export function tcpTrajectory(ep) {
+/** Fig. 10: the TCP path in {W}, as its x-z and y-z projections in mm (2-D: no WebGL needed), side by
+ *  side, or one above the other where the figure is narrower than `NARROW_PX`. */
+export function tcpTrajectory(ep, { width = 800 } = {}) {
+  const narrow = width < NARROW_PX;
   const mm = (i) => ep.tcp_m.map((p) => p[i] * 1000);
   const z = mm(2);
-  const marker = { color: ep.t_s, colorscale: "Viridis", size: 4, colorbar: { title: { text: "t [s]" }, x: 1.02 } };
+  const marker = { color: ep.t_s, colorscale: "Viridis", size: 4, colorbar: { title: { text: "t [s]" }, x: 1.02, thickness: narrow ? 14 : 30 } };
   return {
     data: [
       { type: "scatter", mode: "lines+markers", name: "x-z", x: mm(0), y: z, xaxis: "x", yaxis: "y", marker, line: { color: "#aaa", width: 1 }, hovertemplate: "x %{x:.3f} mm<br>z %{y:.3f} mm<extra></extra>" },
       { type: "scatter", mode: "lines+markers", name: "y-z", x: mm(1), y: z, xaxis: "x2", yaxis: "y2", marker: { ...marker, showscale: false }, line: { color: "#aaa", width: 1 }, hovertemplate: "y %{x:.3f} mm<br>z %{y:.3f} mm<extra></extra>" },
     ],
-    layout: base({
+    layout: base(narrow ? {
+      height: 680, showlegend: false,
+      xaxis: { title: { text: "x [mm]" } }, yaxis: { title: { text: "z [mm]" }, domain: [0.57, 1] },
+      xaxis2: { title: { text: "y [mm]" }, anchor: "y2" }, yaxis2: { title: { text: "z [mm]" }, domain: [0, 0.43], anchor: "x2" },
+    } : {
       height: 380, showlegend: false,
       xaxis: { title: { text: "x [mm]" }, domain: [0, 0.44] }, yaxis: { title: { text: "z [mm]" } },
       xaxis2: { title: { text: "y [mm]" }, domain: [0.54, 0.98] }, yaxis2: { title: { text: "z [mm]" }, anchor: "x2" },
@@ -193,8 +250,10 @@ export function tcpTrajectory(ep) {
 const SYMBOLS = ["circle-open", "square-open", "triangle-up-open", "diamond-open", "cross-thin-open", "x-thin-open", "star-open", "hexagon-open"];
 
 /** ETCL gains and each reference's prediction per dimension: translational gains [m/N] and
- *  rotational ones [rad/(N m)] on panels of their own (log axes), the legend below both. */
-export function etclChart(etcl) {
+ *  rotational ones [rad/(N m)] on panels of their own (log axes), side by side or, narrower than
+ *  `NARROW_PX`, one above the other; the legend below both. */
+export function etclChart(etcl, { width = 800 } = {}) {
+  const narrow = width < NARROW_PX;
   const dims = Object.keys(etcl.gains);
   const trans = dims.filter((d) => ["x", "y", "z"].includes(d));
   const rot = dims.filter((d) => !trans.includes(d));
@@ -210,16 +269,19 @@ export function etclChart(etcl) {
   });
   refs.forEach((ref, k) => pair(`from ${ref.reference}`, ref.gains, { size: 10, symbol: SYMBOLS[k % SYMBOLS.length], color: PALETTE[(k + 1) % PALETTE.length], line: { width: 2 } }, k));
   pair(`ETCL (${etcl.law})`, etcl.gains, { size: 13, symbol: "diamond", color: "#111" }, "etcl");
+  // [x domain, y domain] of the translation and rotation panels, and where each panel's label goes
+  const [dt, dr] = narrow ? [[[0, 1], [0.6, 1]], [[0, 1], [0, 0.4]]] : [[[0, 0.45], [0, 1]], [[0.57, 1], [0, 1]]];
+  const label = (text, [dx, dy]) => ({ text, x: (dx[0] + dx[1]) / 2, xref: "paper", y: dy[1] + 0.02, yref: "paper", yanchor: "bottom", showarrow: false, font: { size: 12, color: "#3a4656" } });
   return {
     data,
     layout: base({
-      height: 360,
-      xaxis: { domain: [0, 0.45], tickvals: trans.map((_, i) => i), ticktext: trans.map((d) => DIM_LABEL[d] || d), range: [-0.5, trans.length - 0.5], zeroline: false },
-      xaxis2: { domain: [0.57, 1], tickvals: rot.map((_, i) => i), ticktext: rot.map((d) => DIM_LABEL[d] || d), range: [-0.5, rot.length - 0.5], zeroline: false },
-      annotations: [["translation", 0.225], ["rotation", 0.785]].map(([text, x]) => ({ text, x, xref: "paper", y: 1.02, yref: "paper", yanchor: "bottom", showarrow: false, font: { size: 12, color: "#3a4656" } })),
-      yaxis: { type: "log", title: { text: "K [m/N]" }, exponentformat: "power" },
-      yaxis2: { type: "log", title: { text: "K [rad/(N m)]" }, exponentformat: "power", anchor: "x2" },
-      legend: { orientation: "h", y: -0.12, x: 0 },
+      height: narrow ? 560 : 360,
+      xaxis: { domain: dt[0], tickvals: trans.map((_, i) => i), ticktext: trans.map((d) => DIM_LABEL[d] || d), range: [-0.5, trans.length - 0.5], zeroline: false },
+      xaxis2: { domain: dr[0], tickvals: rot.map((_, i) => i), ticktext: rot.map((d) => DIM_LABEL[d] || d), range: [-0.5, rot.length - 0.5], zeroline: false, anchor: "y2" },
+      annotations: [label("translation", dt), label("rotation", dr)],
+      yaxis: { type: "log", title: { text: "K [m/N]" }, exponentformat: "power", domain: dt[1] },
+      yaxis2: { type: "log", title: { text: "K [rad/(N m)]" }, exponentformat: "power", anchor: "x2", domain: dr[1] },
+      legend: { orientation: "h", y: narrow ? -0.08 : -0.12, x: 0 },
       margin: { l: 70, r: 20, t: 30, b: 60 },
     }),
   };
@@ -256,7 +318,7 @@ export function schedulePlot(schedule, { bestConstant = null, height = 340 } = {
       height, xaxis: { title: { text: "filtered contact force |F| [N]" }, range: [0, hi] }, yaxis: { title: { text: "gain scale (× ETCL)" }, range: [0, top] },
       shapes: [{ type: "line", x0: p.threshold_n, x1: p.threshold_n, y0: 0, y1: 1, yref: "paper", line: { color: "#888", width: 1 } }],
       annotations: [{ x: p.threshold_n, y: 1, yref: "paper", text: `threshold ${Number(p.threshold_n.toPrecision(3))} N`, showarrow: false, xanchor: "left", yanchor: "top", font: { size: 11, color: "#666" } }],
-      legend: { orientation: "h", y: -0.25 }, margin: { l: 60, r: 20, t: 20, b: 95 },
+      legend: LEGEND_ABOVE, margin: { l: 60, r: 20, t: 10, b: 50 },
     }),
   };
 }
@@ -273,7 +335,7 @@ export function searchCurve(generations, { height = 300 } = {}) {
       { type: "scatter", mode: "lines", name: "best so far", x, y: best, line: { color: "#2e8b57", dash: "dot" }, hovertemplate: "best so far %{y:.4g}<extra></extra>", meta: { role: "best" } },
     ],
     layout: base({ height, xaxis: { title: { text: "search episodes" } }, yaxis: { title: { text: "objective (return; higher is better)" } },
-      legend: { orientation: "h", y: -0.3 }, margin: { l: 70, r: 20, t: 20, b: 90 } }),
+      legend: LEGEND_ABOVE, margin: { l: 70, r: 20, t: 10, b: 50 } }),
   };
 }
 

@@ -125,5 +125,5 @@ function drawComparison(el, jobs, ctx) {
     h("section", { class: "panel" }, h("h2", {}, "Settings and what shipped"),
       h("p", { class: "hint" }, "One column per job; the “its …” rows are the shipped controller's own evaluation on the job's evaluation starts."),
       scrollBox(tableEl, { id: "compare-scroll", cue: "More jobs to the right: scroll the table sideways →" }))].filter(Boolean));
-  if (runs.length) queueMicrotask(() => plot(chart, returnCurves(runs)));
+  if (runs.length) queueMicrotask(() => plot(chart, (width) => returnCurves(runs, { width })));
 }

@@ -1,7 +1,7 @@
 // One controller: what it is (for a reconfigured one: what its bundle ships, and why), its gains, its
 // lineage as links, its evaluation and its bundle (size, sha256, download).
 import { api, listAll } from "./api.js";
-import { badge, bytes, fmt, h, kv, loadOrExplain, table } from "./dom.js";
+import { badge, bytes, fmt, h, kv, loadOrExplain, scrollBox, table } from "./dom.js";
 import { downloadItem } from "./controllers.js";
 import { championLine, evaluations, evaluationTable, METRICS, searchPanel, shippedLabel, shipsPanel } from "./evaluation.js";
 import { controllerLink } from "./job.js";
@@ -88,6 +88,6 @@ function artefactPanel(c, job, ships) {
   return h("section", { class: "panel", id: "controller-artefacts" }, h("h2", {}, "Bundle and networks"),
     rows.length
       ? [h("p", { class: "hint" }, "Downloads are checked against their sha256 in the browser. Run a bundle without the service: ", h("code", {}, `refit artefact run controller-${c.id}-bundle.zip --episodes 10`), "."),
-        h("div", { class: "scroll" }, table(["file", { label: "size", class: "num" }, "sha256", ""], rows, { id: "artefact-table" }))]
+        scrollBox(table(["file", { label: "size", class: "num" }, "sha256", ""], rows, { id: "artefact-table" }), { id: "artefact-table-scroll" })]
       : h("p", { class: "muted" }, "Gains only: no agent or bundle is stored for this controller."));
 }

@@ -1,6 +1,6 @@
 // Controllers: sources and reconfigured ones, lineage, and artefact downloads checked by sha256.
 import { api, listAll } from "./api.js";
-import { badge, fmt, h, notice, shortSha, table } from "./dom.js";
+import { badge, fmt, h, notice, scrollBox, shortSha, table } from "./dom.js";
 import { objectLink } from "./jobs.js";
 
 const DIMS = ["x", "y", "z", "alpha", "beta", "gamma"];
@@ -25,7 +25,7 @@ export async function renderControllers(view) {
     h("div", { class: "panel" },
       h("label", {}, "Kind ", filter),
       h("p", { class: "hint" }, "Gains K: m/N for x, y, z; rad/(N m) for alpha, beta, gamma. Downloads are checked against their sha256 in the browser."),
-      h("div", { class: "scroll" }, body)),
+      scrollBox(body, { id: "controller-table-scroll", cue: "More columns to the right (gains, lineage, artefacts): scroll sideways →" })),
   );
 }
 

@@ -87,6 +87,7 @@ export function scrollBox(child, { id = null, cue = "More to the right: scroll s
     box.classList.toggle("has-more", more);
   };
   box.addEventListener("scroll", update);
+  box.addEventListener("chart-drawn", update);  // a chart inside may have been drawn wider than the box
   new ResizeObserver(update).observe(box);
   return h("div", { class: "scroll-wrap" }, box, line);
 }

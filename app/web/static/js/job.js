@@ -3,7 +3,7 @@
 // gains, similarity heatmap (Fig. 7), learning curve (Fig. 8), the shipped controller's test episode
 // (Fig. 9) and TCP trajectory (Fig. 10), and the stages with their timings.
 import { api, followJob, listAll, TERMINAL } from "./api.js";
-import { badge, fmt, h, kv, loadOrExplain, notice, percent, table } from "./dom.js";
+import { badge, fmt, h, kv, loadOrExplain, notice, percent, scrollBox, table } from "./dom.js";
 import { etclChart, HEATMAP_MODES, loadPlotly, plot, returnCurves, similarityHeatmap, tcpTrajectory, testingView } from "./charts.js";
 import { championLine, evaluations, evaluationTable, searchPanel, shippedLabel, shipsPanel } from "./evaluation.js";
 import { jobReturn, METHODS, objectLink, progressCell } from "./jobs.js";
@@ -150,7 +150,7 @@ function drawSections(el, j, live, heatmap) {
     const ships = shippedLabel(r.evaluation) || "the learned policy";
     out.push(chartBox("testing-view", `Test episode of what ships (${ships})${te.success === undefined ? "" : te.success ? ": inserted" : ": not inserted"}`, testingView(te),
       "Contact wrench and the effective compliance gains over time (paper Fig. 9), each quantity on its own axis and unit; one seeded start, time in seconds (10 ms control periods)."));
-    if (te.tcp_m) out.push(chartBox("tcp-trajectory", `TCP trajectory in {W} (${ships})`, tcpTrajectory(te), "Projections of the tool-centre-point path, colour = time (paper Fig. 10)."));
+    if (te.tcp_m) out.push(chartBox("tcp-trajectory", `TCP trajectory in {W} (${ships})`, (width) => tcpTrajectory(te, { width }), "Projections of the tool-centre-point path, colour = time (paper Fig. 10)."));
   }
   const stages = stagesSection(j);
   if (stages) out.push(stages);
@@ -216,7 +216,7 @@ function heatmapSection(sim, state) {
   return h("section", { class: "panel", id: "heatmap-panel" }, h("h2", {}, "Similarity (sources × action dimensions)"),
     h("p", { class: "hint" }, "W: dimensional transfer weight of each source's sub-policy (paper Fig. 7); Sim, the N-step reward N and the graph term behind it. ",
       withIntervals ? "Cells show the bootstrap interval under the value." : "No bootstrap intervals were recorded for this job.", " Hover a cell for every value."),
-    toggles, h("div", { class: "scroll wide-chart" }, div));
+    toggles, scrollBox(div, { id: "heatmap-scroll", cue: "More dimensions to the right: scroll the heatmap sideways →" }));
 }
 
 function learningSection(j, live) {
@@ -239,7 +239,7 @@ function learningSection(j, live) {
   if (TERMINAL.has(j.state) && j.state !== "succeeded" && !r.training) note += ` The job ${j.state} during training: these are the episodes it finished.`;
   if (streaming) note += " Live: episodes are added as the job trains (from when this page was opened).";
   if (!direct) note += p.with_direct_baseline ? " The direct-training baseline runs after the transfer." : " No direct-training baseline was requested for this job.";
-  return chartBox("learning-curve", "Learning curve", returnCurves(runs, { lines, warmup: r.training ? r.training.warmup_episodes : null }), note);
+  return chartBox("learning-curve", "Learning curve", (width) => returnCurves(runs, { lines, warmup: r.training ? r.training.warmup_episodes : null, width }), note);
 }
 
 function etclSection(etcl) {
@@ -250,12 +250,12 @@ function etclSection(etcl) {
     refs.map((ref) => h("td", { class: "num" }, fmt(ref.gains[d]))),
     h("td", { class: "num" }, etcl.spread ? percent(etcl.spread[d], 2) : "–")));
   const div = h("div", { class: "chart", id: "etcl-chart" });
-  const fig = etclChart(etcl);
-  queueMicrotask(() => plot(div, fig));
+  queueMicrotask(() => plot(div, (width) => etclChart(etcl, { width })));
   return h("section", { class: "panel", id: "etcl" },
     h("h2", {}, `ETCL gains (${etcl.law} law)`),
     h("p", { class: "hint" }, "The gains for the target, and what each reference controller's object predicts; spread = (max − min) / mean over the references."),
     h("div", {},
-      h("div", { class: "scroll" }, table(["dim", "unit", { label: "ETCL", class: "num" }, ...refs.map((r) => ({ label: `from ${r.reference}`, class: "num" })), { label: "spread", class: "num" }], rows, { id: "etcl-table" })),
+      scrollBox(table(["dim", "unit", { label: "ETCL", class: "num" }, ...refs.map((r) => ({ label: `from ${r.reference}`, class: "num" })), { label: "spread", class: "num" }], rows, { id: "etcl-table" }),
+        { id: "etcl-table-scroll", cue: "More references to the right: scroll the table sideways →" }),
       div));
 }
