@@ -269,7 +269,9 @@ def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None,
     wall, cap = _face_classes(local, np.array([0.0, 0.0, 1.0]))
     bad = ~(wall | cap)
     axis_txt = ", ".join(f"{x:.4g}" for x in frame[2])
-    must = f"a peg must have the same section at every height (export the plain prism; set {axis_name} if the insertion axis is another direction)"
+    # what is wrong first (a taper, a twist, ...), then the measurement that found it and what to do
+    must = "a peg must have the same section at every height"
+    fix = f"export the plain prism; set {axis_name} if the insertion axis is another direction"
     shoulders = _shoulders(local, cap, lo, hi)
     if bad.any():
         tilt = np.degrees(np.arcsin(np.clip(np.abs(local.face_normals[bad, 2]), 0, 1)))
@@ -278,9 +280,9 @@ def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None,
         p = mesh.triangles_center[np.flatnonzero(bad)[k]]
         raise CadError(
             "file",
-            f"{filename}: not columnar along the axis ({axis_txt}): {int(bad.sum())} faces are neither walls nor caps, "
-            f"up to {dev:.3g} degrees off (tolerance {WALL_ANGLE_TOL_DEG} degrees), the worst {_where(p)}; "
-            f"{_off_axis_change(local, bad, lo, hi, shoulders, filename)}; {must}",
+            f"{filename}: {_off_axis_change(local, bad, lo, hi, shoulders, filename)}; {must} (not columnar along the axis "
+            f"({axis_txt}): {int(bad.sum())} faces are neither walls nor caps, up to {dev:.3g} degrees off (tolerance "
+            f"{WALL_ANGLE_TOL_DEG} degrees), the worst {_where(p)}; {fix})",
         )
     heights = lo + extent * (np.arange(SLICES) + 0.5) / SLICES
     slices = _slice(local, heights, filename)
@@ -294,8 +296,8 @@ def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None,
             change = sections.compare(pair[0][1], pair[1][1], pair[0][0], pair[1][0])
             raise CadError(
                 "file",
-                f"{filename}: the section at {h - lo:.3g} mm along the axis differs from the one at mid-height by "
-                f"{dev:.2%} of its area (tolerance {SECTION_TOL:.1%}): {sections.describe(change, shoulders=shoulders)}; {must}",
+                f"{filename}: {sections.describe(change, shoulders=shoulders)}; {must} (the section at {h - lo:.3g} mm along "
+                f"the axis differs from the one at mid-height by {dev:.2%} of its area, tolerance {SECTION_TOL:.1%}; {fix})",
             )
     holes = len(mid.interiors)
     outer = Polygon(mid.exterior)

@@ -1,14 +1,15 @@
 """The new-object form with a CAD file: the extracted section is previewed, with its sizes and shape
 scales, before it is stored; a refused file shows the server's reason next to the file field, in the
-form's words, and stores nothing."""
+form's words, and stores nothing; a cone and a twisted prism are refused each with its own reason."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from playwright.sync_api import expect
 
 from browser.harness import open_page, screenshot
-from cad.parts import HEXAGON, dxf_bytes, export, extrude, loft, ring
+from cad.parts import HEXAGON, cone, dxf_bytes, export, extrude, loft, ring, rotated
 from servers import ApiServer
 
 
@@ -68,6 +69,26 @@ def test_a_dxf_needs_its_depth_and_a_taper_is_refused_next_to_the_file(page_, we
     assert set(_stored(web_server)) == before
     assert log.page_errors == [] and log.unexpected_console_errors(allowed_statuses=(422,)) == [], log.console_errors
 
+
+def test_a_cone_and_a_twisted_prism_are_refused_each_with_its_own_reason(page_, web_server):
+    # issue 23: both got the same generic reason ("a tapered, twisted or stepped part, ...")
+    page, log = page_
+    before = set(_stored(web_server))
+    page.fill("#f-name", "ui-cone")
+    error = page.locator('[data-error-for="file"]')
+    _choose(page, "cone.stl", export(cone(6.0, 20.0), "stl"))
+    expect(error).to_contain_text("a taper")
+    taper = error.inner_text()
+    assert "cone.stl" in taper and "the section's area shrinks by" in taper and "twist" not in taper, taper
+    hexagon = np.asarray(HEXAGON)
+    _choose(page, "twist.stl", export(loft(hexagon, rotated(hexagon, 10.0), 20.0), "stl"))
+    expect(error).to_contain_text("a twist")
+    twist = error.inner_text()
+    assert "twist.stl" in twist and "the outline turns by" in twist and "taper" not in twist, twist
+    assert "the “Insertion axis” field" in twist and "a peg must have the same section at every height" in twist, twist
+    screenshot(page, "objects-cad-twist-refused")
+    assert set(_stored(web_server)) == before
+    assert log.page_errors == [] and log.unexpected_console_errors(allowed_statuses=(422,)) == [], log.console_errors
 
 def test_leaving_the_file_kind_restores_the_depth(page_):
     page, log = page_
