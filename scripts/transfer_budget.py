@@ -227,6 +227,73 @@ def _rho(a, b) -> float | None:
     return None if not np.isfinite(rho) else float(rho)
 
 
+def merge(parts: list[Path], out: Path) -> dict:
+    """Targets measured by separate runs (one process per target) into one file, with the summary."""
+    data: dict = {"targets": {}}
+    for p in parts:
+        d = json.loads(p.read_text())
+        data["about"], data["measure"] = d["about"], d["measure"]
+        data["targets"].update(d["targets"])
+    data["runs"] = [r for t in data["targets"].values() for r in t["runs"]]
+    data["summary"] = summary(data)
+    out.write_text(json.dumps(data, indent=1) + "\n")
+    plot(data, out.with_suffix(".png"))
+    return data
+
+
+def summary(data: dict) -> dict:
+    """Per target: the median warm budget (W, equal), the ratio to the cold budget, the zero-shot gaps."""
+    out = {}
+    for name, t in data["targets"].items():
+        runs = t["runs"]
+
+        def median_budget(key: str):
+            b = [r[key] if r[key] is not None else max(WARM_BUDGETS) + 1 for r in runs]
+            return float(np.median(b))
+
+        mw, me = median_budget("warm_budget"), median_budget("equal_warm_budget")
+        out[name] = {
+            "seeds": len(runs), "median_warm_budget": mw, "median_equal_warm_budget": me,
+            "warm_budgets": [r["warm_budget"] for r in runs], "equal_warm_budgets": [r["equal_warm_budget"] for r in runs],
+            # episodes a job runs, the scan's 144 included in both
+            "total_episodes_cold": COLD_BUDGET + t["scan"]["episodes"], "total_episodes_warm": mw + t["scan"]["episodes"],
+            "zero_shot_minus_cold": [r["zero_shot_return"] - r["cold_return"] for r in runs],
+            "zero_shot_etcl_units_minus_cold": [r["zero_shot_etcl_units_return"] - r["cold_return"] for r in runs],
+            "spearman_sim_vs_zero_shot": [r["spearman_sim_vs_zero_shot"] for r in runs],
+            "spearman_transfer_reading_vs_zero_shot": t["spearman_transfer_reading_vs_zero_shot"],
+        }
+    return out
+
+
+def plot(data: dict, path: Path) -> None:
+    """Held-out return of the cold search at 960 and of each start (zero-shot W, equal, ETCL units,
+    each source alone), per target: the picture of the table in docs/results.md."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(data["targets"])
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.8), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        t = data["targets"][name]
+        rows = {"cold search, 960": [r["cold_return"] for r in t["runs"]],
+                "zero-shot, W": [r["zero_shot_return"] for r in t["runs"]],
+                "zero-shot, equal": [r["equal_warm_points"][0]["mean_return"] for r in t["runs"]],
+                "zero-shot, W, ETCL units": [r["zero_shot_etcl_units_return"] for r in t["runs"]]}
+        for a in t["alone"]:
+            rows[f"{a['source'].split('-')[0]} alone"] = [a["zero_shot_return"]]
+        for k, (label, v) in enumerate(rows.items()):
+            ax.scatter([k] * len(v), v, s=18)
+            ax.hlines(np.mean(v), k - 0.3, k + 0.3)
+        ax.set_xticks(range(len(rows)), list(rows), rotation=60, ha="right", fontsize=8)
+        ax.set_title(f"{t['target']} ({len(t['runs'])} seeds)", fontsize=9)
+        ax.set_ylabel("held-out mean return, higher is better", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     global EVAL_STARTS
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -235,7 +302,11 @@ def main() -> None:
     ap.add_argument("--out", default=str(RESULTS / "transfer_budget.json"))
     ap.add_argument("--eval-starts", type=int, default=EVAL_STARTS, help="a smoke test's smaller evaluation")
     ap.add_argument("--scan-starts", type=int, default=ScanConfig.starts, help="a smoke test's smaller scan")
+    ap.add_argument("--merge", nargs="+", type=Path, help="merge these runs' files into --out (and the PNG) instead")
     args = ap.parse_args()
+    if args.merge:
+        print(json.dumps(merge(args.merge, Path(args.out))["summary"], indent=1))
+        return
     EVAL_STARTS = args.eval_starts
     out = Path(args.out)
     data = json.loads(out.read_text()) if out.is_file() else {"targets": {}}
