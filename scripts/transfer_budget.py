@@ -78,13 +78,16 @@ def _target(name: str) -> tuple[dict, str]:
     return preset(name[0], int(name[1:])).assembly.to_dict(), name[0]
 
 
-def _algorithm1(target: dict, group: str, seeds: int) -> list[dict]:
-    """W and total Sim per seed: the step-9 reruns' for a group target, else Algorithm 1 once (seed 0)."""
+def _algorithm1(target: dict, group: str, seeds: int, cache: Path | None = None) -> list[dict]:
+    """W and total Sim per seed: the step-9 reruns' for a group target, else Algorithm 1 once (seed 0),
+    kept in `cache` so that runs of other seeds of the same target reuse it."""
     fig7 = RESULTS / f"fig7_{group}.json"
     if target["name"] == preset(group, 5).assembly.name:
         runs = json.loads(fig7.read_text())["per_seed"][:seeds]
         return [{"sources": r["sources"], "weights": r["weights"],
                  "total_sim": np.asarray(r["similarity"]).sum(axis=1).tolist(), "from": fig7.name} for r in runs]
+    if cache is not None and cache.is_file():
+        return [json.loads(cache.read_text())] * seeds
     import torch
 
     from app.learning.agent import Agent, load_agent
@@ -103,6 +106,8 @@ def _algorithm1(target: dict, group: str, seeds: int) -> list[dict]:
                               Agent(actor=init_networks(spec, 0)[0], critic=Critic(spec)).act, SimilarityConfig(seed=0))
     row = {"sources": list(res.sources), "weights": np.asarray(res.weights).tolist(),
            "total_sim": np.asarray(res.similarity).sum(axis=1).tolist(), "from": "Algorithm 1, seed 0, run here"}
+    if cache is not None:
+        cache.write_text(json.dumps(row))
     return [row] * seeds
 
 
@@ -163,11 +168,13 @@ def _warm(run, scan: ScanResult, env_fn, seed: int, start: GainSchedule, sigma0:
     return {"warm_budget": reached[0] if reached else None, "points": points}
 
 
-def measure(name: str, seeds: int, scan_cfg: ScanConfig = ScanConfig()) -> dict:
+def measure(name: str, seeds: list[int], scan_cfg: ScanConfig = ScanConfig(), cache: Path | None = None,
+            save=None) -> dict:
+    """The target's measure for `seeds`; `save(partial)` after every seed (a long run keeps what it did)."""
     target, group = _target(name)
     env_fn = peg_in_hole(target, None)
     library = source_schedules()
-    sims = _algorithm1(target, group, seeds)
+    sims = _algorithm1(target, group, max(seeds) + 1, cache)
     sources = [library[n] for n in sims[0]["sources"]]
     n = len(sources)
     from similarity_geometry import features  # the geometric distance of step 9 (log shape scales, R, L)
@@ -192,7 +199,7 @@ def measure(name: str, seeds: int, scan_cfg: ScanConfig = ScanConfig()) -> dict:
         equal_start = tr.mixture(sources, tr.parameter_weights(tr.equal_weights(n)), bounds, limit)
         equal_sigma = tr.spread(sources, tr.parameter_weights(tr.equal_weights(n)), space, limit, cold_sigma)
         runs = []
-        for seed in range(seeds):
+        for seed in seeds:
             W = tr.parameter_weights(sims[seed]["weights"])
             start = tr.mixture(sources, W, bounds, limit)
             sigma = tr.spread(sources, W, space, limit, cold_sigma)
@@ -216,10 +223,14 @@ def measure(name: str, seeds: int, scan_cfg: ScanConfig = ScanConfig()) -> dict:
             print(f"{name} seed {seed}: cold {row['cold_return']:.2f}, zero-shot {row['zero_shot_return']:.2f}, "
                   f"warm W {row['warm_budget']}, warm equal {row['equal_warm_budget']} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
-    transfer_reading = _rho([a["scan_starts_return"] for a in alone], [a["zero_shot_return"] for a in alone])
-    return {"target": target["name"], "group": group, "sources": [s.name for s in sources], "scan": scan.to_dict(),
-            "similarity_from": sims[0]["from"], "alone": alone, "runs": runs,
-            "spearman_transfer_reading_vs_zero_shot": transfer_reading, "wall_s": time.perf_counter() - t0}
+            record = {"target": target["name"], "group": group, "sources": [s.name for s in sources],
+                      "scan": scan.to_dict(), "similarity_from": sims[0]["from"], "alone": alone, "runs": runs,
+                      "spearman_transfer_reading_vs_zero_shot":
+                          _rho([a["scan_starts_return"] for a in alone], [a["zero_shot_return"] for a in alone]),
+                      "wall_s": time.perf_counter() - t0}
+            if save is not None:
+                save(record)
+    return record
 
 
 def _rho(a, b) -> float | None:
@@ -245,7 +256,7 @@ def summary(data: dict) -> dict:
     """Per target: the median warm budget (W, equal), the ratio to the cold budget, the zero-shot gaps."""
     out = {}
     for name, t in data["targets"].items():
-        runs = t["runs"]
+        runs = sorted(t["runs"], key=lambda r: r["seed"])
 
         def median_budget(key: str):
             b = [r[key] if r[key] is not None else max(WARM_BUDGETS) + 1 for r in runs]
@@ -299,6 +310,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--targets", nargs="+", default=["A5", "X-hexagon"])
     ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--only-seeds", type=int, nargs="+", help="these seeds instead of 0 .. seeds-1 (one process each)")
     ap.add_argument("--out", default=str(RESULTS / "transfer_budget.json"))
     ap.add_argument("--eval-starts", type=int, default=EVAL_STARTS, help="a smoke test's smaller evaluation")
     ap.add_argument("--scan-starts", type=int, default=ScanConfig.starts, help="a smoke test's smaller scan")
@@ -312,10 +324,16 @@ def main() -> None:
     data = json.loads(out.read_text()) if out.is_file() else {"targets": {}}
     data["about"] = __doc__.strip().splitlines()[0] + " python scripts/transfer_budget.py"
     data["measure"] = __doc__.split("The measure, fixed before the run (issue 22): ")[1].split("\n\n")[0]
-    for name in args.targets:
-        data["targets"][name] = measure(name, args.seeds, ScanConfig(starts=args.scan_starts))
+    seeds = args.only_seeds or list(range(args.seeds))
+
+    def save(name: str, record: dict) -> None:
+        data["targets"][name] = record
         data["runs"] = [r for t in data["targets"].values() for r in t["runs"]]
         out.write_text(json.dumps(data, indent=1) + "\n")
+
+    for name in args.targets:
+        measure(name, seeds, ScanConfig(starts=args.scan_starts), cache=out.parent / f"similarity_{name}.json",
+                save=lambda rec, name=name: save(name, rec))
 
 
 if __name__ == "__main__":
