@@ -2,14 +2,15 @@
 
 Each selected test runs twice in a row: in a copy of the tree at `--rev` (`git archive`, with this
 tree's .venv linked in, PYTHONPATH pointing at the copy so that its `app` is the one imported) and in
-a copy at `--after` (default: this working tree itself). Other engineers change the same working tree,
-so give both revisions (a commit and its parent) to compare exactly one change. Per run: wall seconds of the test case (setup + call + teardown, from pytest's
-JUnit XML), wall seconds of the whole pytest process, and CPU seconds of it and every process it
-waited for (servers, CLI subprocesses: `RUSAGE_CHILDREN`), with the load average before it. The
-machine is shared, so read the ratio of the pair, not the absolute figures.
+a copy at `--after` (or this working tree itself). Other engineers change the same working tree, so a
+commit and its parent compare exactly one change. Per run: wall seconds of each test case (setup +
+call + teardown, from pytest's JUnit XML), wall seconds of the whole pytest process, and CPU seconds of
+it and every process it waited for (servers, CLI subprocesses: `RUSAGE_CHILDREN`), with the load
+average before it. The machine is shared, so read the ratio of the pair, not the absolute figures.
 
-    .venv/bin/python -m benchmarks test_suite                   # every test of SLOW_TESTS, BASELINE vs the tree
+    .venv/bin/python -m benchmarks test_suite                   # every test of SLOW_TESTS, BASELINE vs CHANGE
     .venv/bin/python benchmarks/test_suite.py --rev C^ --after C -k schedule   # those whose id contains "schedule"
+    .venv/bin/python benchmarks/test_suite.py --rev HEAD --after ''            # HEAD against the working tree
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-#: The tree before item 11's speed-ups (the commit they start from).
-BASELINE = "5fe528a"
+#: Item 11's speed-ups (one commit) and the tree before them: the defaults rerun docs/benchmarks.md's table.
+BASELINE, CHANGE = "9f2efd1^", "9f2efd1"
 #: The tests this work changed, or the code under them, as pytest node ids.
 SLOW_TESTS = [
     "tests/learning/test_schedule.py::test_cli_search_killed_mid_search_resumes_to_the_same_schedule",
@@ -38,6 +39,9 @@ SLOW_TESTS = [
     "tests/test_readme.py::test_quick_start_make_demo_then_the_printed_way_back_to_the_dashboard",
     "tests/cli/test_service_cli.py::test_demo_in_a_terminal_keeps_its_dashboard_up_until_ctrl_c",
 ]
+#: Tests run without PYTHONPATH: the wheel test's server must import `app` from the wheel, and its
+#: `start_api` passes this environment on (pytest's own `python -m` still imports the copy's `app`).
+WITHOUT_PYTHONPATH = {"tests/deploy/test_wheel.py"}
 RESULTS = REPO / "docs" / "results" / "test_suite.json"
 
 
@@ -59,7 +63,9 @@ def tree_at(rev: str, into: Path) -> Path:
 def run_pytest(tree: Path, node: str, junit: Path) -> tuple[dict, str]:
     """One pytest process on `node` in `tree`: its exit status, wall and CPU seconds and the cases' times
     (no paths: the JSON is committed), and what pytest printed."""
-    env = {**os.environ, "PYTHONPATH": str(tree)}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    if node.split("::")[0] not in WITHOUT_PYTHONPATH:
+        env["PYTHONPATH"] = str(tree)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     load = os.getloadavg()
     start = time.perf_counter()
@@ -81,8 +87,19 @@ def short(rev: str) -> str:
     return subprocess.run(["git", "rev-parse", "--short", rev], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
 
 
-def measure(nodes: list[str], rev: str = BASELINE, after: str | None = None) -> dict:
-    """Before (`rev`) then after (`after`, or the working tree) for each node, back to back."""
+def save(pair: dict, out: Path) -> None:
+    """Add one measured pair to `out`, replacing an earlier row of the same test (so a run of some of the
+    tests keeps the others' rows, and a run killed half-way keeps what it measured)."""
+    record = json.loads(out.read_text()) if out.is_file() else {"cpus": os.cpu_count(), "rows": []}
+    record["load_note"] = "the machine was shared: read each pair's ratio, not the absolute seconds"
+    record["rows"] = [r for r in record["rows"] if r["node"] != pair["node"]] + [pair]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1) + "\n")
+
+
+def measure(nodes: list[str], out: Path, rev: str = BASELINE, after: str | None = None) -> list[dict]:
+    """Before (`rev`) then after (`after`, or the working tree) for each node, back to back; each pair is
+    saved to `out` as soon as it is measured."""
     rev = short(rev)
     after_label = short(after) if after else f"{short('HEAD')} + working tree"
     rows = []
@@ -90,20 +107,21 @@ def measure(nodes: list[str], rev: str = BASELINE, after: str | None = None) -> 
         base = tree_at(rev, Path(tmp))
         current = tree_at(short(after), Path(tmp)) if after else REPO
         for i, node in enumerate(nodes):
-            pair = {"node": node, "baseline": rev, "after": after_label}
+            pair = {"node": node, "before_rev": rev, "after_rev": after_label}
             for label, tree in (("before", base), ("after", current)):
                 pair[label], output = run_pytest(tree, node, Path(tmp) / f"{i}-{label}.xml")
                 if pair[label]["returncode"]:
                     print(output[-3000:])
                 print(f"{label:6} {pair[label]['wall_s']:7.1f} s wall {pair[label]['cpu_s']:7.1f} s CPU "
                       f"(load {pair[label]['load_average_before'][0]:.1f}, exit {pair[label]['returncode']}) {node}", flush=True)
+            save(pair, out)
             rows.append(pair)
-    return {"cpus": os.cpu_count(), "rows": rows}
+    return rows
 
 
-def print_table(record: dict) -> None:
+def print_table(rows: list[dict]) -> None:
     print("\n| test | before s | after s | before CPU s | after CPU s |\n|---|---|---|---|---|")
-    for row in record["rows"]:
+    for row in rows:
         b, a = row["before"], row["after"]
         for case in sorted(set(b["cases"]) | set(a["cases"])):
             bs, as_ = b["cases"].get(case, {}).get("s"), a["cases"].get(case, {}).get("s")
@@ -115,17 +133,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-k", default="", help="only the node ids containing this text")
     parser.add_argument("--rev", default=BASELINE, help="the revision before")
-    parser.add_argument("--after", default=None, help="the revision after (default: this working tree)")
+    parser.add_argument("--after", default=CHANGE, help="the revision after ('': this working tree)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv if argv is not None else [])
-    record = measure([n for n in SLOW_TESTS if args.k in n], args.rev, args.after)
-    print_table(record)
-    record["load_note"] = "the machine was shared: read each pair's ratio, not the absolute seconds"
-    if args.out.is_file():  # a run of some of the tests replaces their rows and keeps the others'
-        kept = [r for r in json.loads(args.out.read_text())["rows"] if r["node"] not in {n["node"] for n in record["rows"]}]
-        record["rows"] = kept + record["rows"]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(record, indent=1) + "\n")
+    print_table(measure([n for n in SLOW_TESTS if args.k in n], args.out, args.rev, args.after or None))
     print(f"-> {args.out.relative_to(REPO) if args.out.is_relative_to(REPO) else args.out}")
 
 
