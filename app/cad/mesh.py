@@ -246,9 +246,13 @@ def _off_axis_change(local, bad: np.ndarray, lo: float, hi: float, shoulders: li
     heights = np.array([b0 + (b1 - b0) / (2 * SLICES), b1 - (b1 - b0) / (2 * SLICES)])
     try:
         lower, upper = _slice(local, heights, filename)
+        return sections.describe(sections.compare(lower, upper, heights[0] - lo, heights[1] - lo), shoulders=shoulders,
+                                 end=end)
     except CadError as exc:  # a section there has no outline or several: say so rather than guess
         return exc.errors[0].reason.removeprefix(f"{filename}: ")
-    return sections.describe(sections.compare(lower, upper, heights[0] - lo, heights[1] - lo), shoulders=shoulders, end=end)
+    except Exception:  # noqa: BLE001 - a degenerate (e.g. corrupted) mesh whose sections trimesh cannot build:
+        # the refusal stands, only its description is the generic one
+        return "a tapered, twisted or stepped part, or one with chamfered, rounded or slanted ends, has no constant section"
 
 
 def section_from_mesh(data: bytes, filename: str, fmt: str, scale: float | None, axis_opt: str | None,
