@@ -108,13 +108,25 @@ def test_schedule_search_alone_ships_without_an_agent(embedded):
 
 
 def test_the_search_starts_from_the_sources_own_schedules(embedded):
-    """Step 15: the seed sources carry their own searched schedules; a job's search starts from their
-    mixture (equal weights where no Algorithm 1 ran), and `schedule_start: cold` from the best constant."""
+    """Step 15: sources that carry their own searched schedule (as the seed registry's do after `refit
+    seed schedules`); a job's search starts from their mixture (equal weights where no Algorithm 1 ran,
+    in units of each object's stable limit), and `schedule_start: cold` from the best constant."""
     with embedded.client(embedded.admin_key) as client:
+        objects = {o["name"]: o for o in client.get("/api/v1/objects", params={"limit": 100}).json()["items"]}
+        gains = client.get("/api/v1/controllers", params={"kind": "source", "limit": 1}).json()["items"][0]["gains"]
+        sources = []
+        for label, limit in ((2, 0.5), (4, 0.5)):
+            obj = objects[preset("A", label).assembly.name]
+            schedule = {"parameters": {"contact_lateral": limit, "free_lateral": 0.1, "contact_axial": limit,
+                                       "free_axial": 0.1, "contact_tilt": limit, "free_tilt": 0.1,
+                                       "threshold_n": 0.3, "width_n": 0.05},
+                        "bounds": {"scale_min": 0.05, "scale_max": limit}}
+            body = {"object_id": obj["id"], "name": f"A{label} scheduled", "gains": gains, "metrics": {"schedule": schedule, "schedule_search": {"stable_limit": limit, "beats_best_constant": True}}}
+            sources.append(client.post("/api/v1/controllers", json=body).raise_for_status().json())
+        bad = {**body, "metrics": {"schedule": schedule, "schedule_search": {"stable_limit": 3, "beats_best_constant": True}}}
+        r = client.post("/api/v1/controllers", json=bad)
+        assert r.status_code == 422 and "metrics.schedule_search.stable_limit" in r.text
         target = client.post("/api/v1/objects", json=preset("A", 5).assembly.to_dict()).raise_for_status().json()
-        sources = [c for c in client.get("/api/v1/controllers", params={"kind": "source", "limit": 100}).json()["items"]
-                   if c["name"].startswith("A")]
-        assert all(c["metrics"]["schedule_search"]["beats_best_constant"] for c in sources)
         results = {}
         for start in ("auto", "cold"):
             job = client.post("/api/v1/reconfigurations", json={
@@ -125,9 +137,15 @@ def test_the_search_starts_from_the_sources_own_schedules(embedded):
             results[start] = done["result"]
         warm = results["auto"]["schedule"]
         assert warm["start"]["from"] == "sources" and warm["start"]["weights"] == "equal"
-        assert warm["start"]["sources"] == [c["name"] for c in sources] and warm["start"]["episodes_saved"] == 960
-        # no search episodes: what ships as the schedule is the mixture itself (zero-shot)
-        assert warm["searched"] and warm["schedule"] == warm["start"]["schedule"]
+        assert warm["start"]["sources"] == ["A2 scheduled", "A4 scheduled"] and warm["start"]["episodes_saved"] == 960
+        # both sources at their limit in contact and 0.2 of it in free motion: so is the mixture, at the target's limit
+        limit = warm["scan"]["stable_limit"]
+        params = warm["schedule"]["parameters"]
+        assert params["contact_lateral"] == pytest.approx(min(limit, warm["schedule"]["bounds"]["scale_max"]))
+        assert params["free_axial"] == pytest.approx(0.2 * limit)
+        # no search episodes: what the evaluation runs as the schedule is the mixture itself (zero-shot)
+        assert warm["searched"]  # (through the search's unit space and back: equal to the last bit but one)
+        assert warm["schedule"]["parameters"] == pytest.approx(warm["start"]["schedule"]["parameters"], rel=1e-12)
         assert "schedule" in results["auto"]["evaluation"]["baselines"]
         cold = results["cold"]["schedule"]
         assert cold["start"] == {"from": "best_constant"} and not cold["searched"]

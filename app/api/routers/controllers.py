@@ -202,9 +202,28 @@ def _schedule(spec: ControllerCreate) -> dict[str, Any] | None:
         raise field_error(422, f"metrics.schedule.{exc.field}", exc.reason) from None
 
 
+def _schedule_search(spec: ControllerCreate) -> None:
+    """A declared `metrics.schedule_search` (what carries the schedule to another object, step 15) needs
+    the object's stable limit and whether the schedule beats its best constant: 422 naming the field."""
+    meta = spec.metrics.get("schedule_search")
+    if meta is None:
+        return
+    if not isinstance(meta, dict):
+        raise field_error(422, "metrics.schedule_search", "must be an object")
+    if "schedule" not in spec.metrics:
+        raise field_error(422, "metrics.schedule_search", "describes a schedule: metrics.schedule is missing")
+    limit = meta.get("stable_limit")
+    if isinstance(limit, bool) or not isinstance(limit, (int, float)) or not 0 < limit <= 2:
+        raise field_error(422, "metrics.schedule_search.stable_limit", "a number in (0, 2]: the scale of the ETCL gains "
+                          "up to which the object inserts stably")
+    if not isinstance(meta.get("beats_best_constant"), bool):
+        raise field_error(422, "metrics.schedule_search.beats_best_constant", "true or false")
+
+
 def _register(session: Session, store: ArtefactStore, idem: Idempotency, spec: ControllerCreate, files: dict[str, UploadFile]) -> JSONResponse:
     network = _network(spec, files)
     schedule = _schedule(spec)
+    _schedule_search(spec)
     staged = _Staged(store)
     try:
         for part in AGENT_PARTS:
