@@ -62,3 +62,15 @@ def test_registered_sources_carry_their_schedule(one_source_registry, tmp_path):
     assert c.metrics["schedule"]["parameters"] == record["schedule"]["parameters"]
     assert c.metrics["schedule_search"]["stable_limit"] == record["scan"]["stable_limit"]
     assert c.metrics["schedule_search"]["beats_best_constant"] == record["beats_best_constant"]
+
+
+def test_the_shipped_seed_sources_each_carry_a_schedule_that_beats_their_constant():
+    """The committed registry (`refit seed schedules` on models_store/seed): every source, not the groups'
+    targets, has its schedule, pinned by the manifest, better than its own best constant (paired)."""
+    manifest = verify_seed(DEFAULT_ROOT)
+    sources = [a for a in manifest["agents"] if a["label"] != 5]
+    assert len(sources) == 8 and all(SCHEDULE_FILE in a["files"] for a in sources)
+    for a in sources:
+        record = json.loads((DEFAULT_ROOT / a["dir"] / SCHEDULE_FILE).read_text())
+        assert record["search"]["episodes"] == 960 and record["beats_best_constant"], a["name"]
+        assert record["vs_best_constant"]["interval_90"][0] > 0
