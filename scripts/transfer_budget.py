@@ -7,8 +7,9 @@ constant scan, which a warm and a cold search both run and share) at which the w
 held-out return reaches the cold search's held-out return at the full default budget (960), per target
 and seed; the median over 5 seeds is the headline (aim: <= 1/3 of the cold budget). Held-out: the 100
 evaluation starts (`evaluation_seed`), never the search's or the scan's. Budgets tried, in order: 0 (the
-warm start itself, i.e. zero-shot with the target's scan), 48, 144, 320 episodes; the search stops at the
-first that reaches, and `warm_budget` is null when none up to 320 does (the transfer saves less than 3x).
+warm start itself, i.e. zero-shot with the target's scan), 48, 144, 288 episodes (whole generations of 48);
+the search stops at the first that reaches, and `warm_budget` is null when none does (the transfer saves
+less than 3x). The first run listed 320, which no generation ends at: it evaluated 0, 48 and 144 only.
 Warm starts: W (Algorithm 1's weights from the step-9 reruns, docs/results/fig7_*.json, seed by seed for
 the group targets; for a shape outside the presets Algorithm 1 is run once, seed 0, and used for every
 search seed) and equal weights, each from the mixture in units of the stable limit
@@ -52,7 +53,7 @@ from app.presets import load_group, preset  # noqa: E402
 RESULTS = REPO / "docs/results"
 EVAL_STARTS = 100
 COLD_BUDGET = 960
-WARM_BUDGETS = (0, 48, 144, 320)
+WARM_BUDGETS = (0, 48, 144, 288)  # ends of whole generations (48 episodes each)
 #: a shape outside the presets and the group whose sources it takes (hexagon: one convex section like
 #: group A's; L-shape: a union of two rectangles like group B's)
 OUTSIDE = {"X-hexagon": ("A", "hexagon"), "X-l-shape": ("B", "l-shape")}
