@@ -104,15 +104,10 @@ def spread(sources: Sequence[SourceSchedule], weights: np.ndarray, space, target
     source's schedule (carried to the target) from the mixture, in the search's [0, 1] space, kept in
     [SIGMA_MIN, cold_sigma]. Sources that agree give a narrow start; a lone source gives SIGMA_MIN."""
     bounds = space.bounds
-    lo, hi = bounds.low_high()
     mix = space.to_unit(mixture(sources, weights, bounds, target_limit, unit))
+    alone = np.ones((1, len(PARAMETERS)))  # one source with all the weight: that source, carried to the target
     w = np.asarray(weights)
-    sq = []
-    for k, s in enumerate(sources):
-        v = s.relative(unit)
-        if unit == "limit":
-            v[:SCALES] *= float(target_limit)
-        u = space.to_unit(GainSchedule.from_vector(np.clip(v, lo, hi), bounds))
-        sq.append(w[k] * (u - mix) ** 2)
+    sq = [w[k] * (space.to_unit(mixture([s], alone, bounds, target_limit, unit)) - mix) ** 2
+          for k, s in enumerate(sources)]
     rms = float(np.sqrt(np.mean(np.sum(sq, axis=0))))
     return float(np.clip(rms, SIGMA_MIN, cold_sigma))
