@@ -34,11 +34,12 @@ def cad_workers_of(pid: int) -> list[int]:
     (export(cylinder(), "stl"), "pin.iges", ImportOptions(), "file"),
 ])
 def test_option_errors_are_refused_before_a_worker_starts(data, filename, options, field):
+    before = set(cad_workers_of(os.getpid()))  # earlier tests' pools in this process may still have theirs
     pool = CadPool(CadLimits())
     try:
         with pytest.raises(CadError) as refused:
             pool.run(data, filename, options)
         assert [e.field for e in refused.value.errors] == [field]
-        assert cad_workers_of(os.getpid()) == []
+        assert set(cad_workers_of(os.getpid())) - before == set()  # this pool started none
     finally:
         pool.close()
