@@ -21,8 +21,11 @@ from servers import wait_until
 
 pytestmark = [pytest.mark.services, pytest.mark.slow]
 
-#: a small job of the default shape: the scan (9 scales x 4 starts), 2 generations of 8 candidates x 6 starts
-PARAMS = {"method": "schedule", "schedule_episodes": 96, "scan_starts": 4, "eval_starts": 2, "seed": 0}
+#: a small job of the default shape: the scan (9 scales x 4 starts), 2 generations of 8 candidates x 6 starts,
+#: from the best constant (the seed sources carry schedules: "auto" would start from their mixture, which
+#: the local search below does not)
+PARAMS = {"method": "schedule", "schedule_episodes": 96, "scan_starts": 4, "eval_starts": 2, "seed": 0,
+          "schedule_start": "cold"}
 
 
 @pytest.fixture(scope="module")
