@@ -59,14 +59,18 @@ WARM_BUDGETS = (0, 48, 144, 288)  # ends of whole generations (48 episodes each)
 OUTSIDE = {"X-hexagon": ("A", "hexagon"), "X-l-shape": ("B", "l-shape")}
 
 
+def step14_records() -> list[tuple[str, dict]]:
+    """(file name, object record) of step 14's 960-episode searches, seed 0 (scripts/schedule_experiments.py)."""
+    return [(f.name, o) for f in sorted(RESULTS.glob("schedule_objects_960*.json"))
+            for o in json.loads(f.read_text())["objects"]]
+
+
 def source_schedules() -> dict[str, tr.SourceSchedule]:
     out = {}
-    for f in sorted(RESULTS.glob("schedule_objects_960*.json")):
-        for o in json.loads(f.read_text())["objects"]:
-            scan = o["scan"]
-            bounds = ScheduleBounds(scale_min=min(0.05, scan["best_scale"] / 4), scale_max=min(scan["stable_limit"], 2.0))
-            sched = GainSchedule.from_dict({"parameters": o["schedule_parameters"], "bounds": bounds.to_dict()})
-            out[o["object"]] = tr.SourceSchedule(o["object"], sched, float(scan["stable_limit"]))
+    for _, o in step14_records():
+        bounds = ScanResult(rows=[], **o["scan"]).bounds()  # the bounds the search ran in
+        sched = GainSchedule.from_dict({"parameters": o["schedule_parameters"], "bounds": bounds.to_dict()})
+        out[o["object"]] = tr.SourceSchedule(o["object"], sched, float(o["scan"]["stable_limit"]))
     return out
 
 
@@ -119,15 +123,11 @@ def _evaluate(env_fn, schedule: GainSchedule) -> float:
 def _recorded_cold(target_name: str, seed: int) -> dict | None:
     """A cold search recorded by step 14's experiments with the same code, scan and evaluation starts
     (seed 0 of every preset and outside shape: docs/results/schedule_objects_960*.json; rerunning one
-    reproduced it to the last digit, X-hexagon -19.92)."""
+    reproduced X-hexagon's to the printed two decimals, -19.92)."""
     if seed != 0:
         return None
-    for f in sorted(RESULTS.glob("schedule_objects_960*.json")):
-        for o in json.loads(f.read_text())["objects"]:
-            if o["object"] == target_name:
-                return {"cold_return": o["schedule"]["mean_return"], "cold_schedule": o["schedule_parameters"],
-                        "cold_from": f.name}
-    return None
+    return next(({"cold_return": o["schedule"]["mean_return"], "cold_schedule": o["schedule_parameters"],
+                  "cold_from": name} for name, o in step14_records() if o["object"] == target_name), None)
 
 
 def _cold(name: str, run, scan: ScanResult, env_fn, seed: int, target_name: str) -> dict:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -349,9 +349,7 @@ def schedule_runner(ctx: PipelineContext, job: JobView, assembly: dict, gains: d
 
 def run_schedule(ctx: PipelineContext, job: JobView) -> None:
     """The constant scan and the schedule search (CMA-ES), resuming from the job's checkpoint."""
-    from app.learning.schedule_search import constant_scan, search_schedule
-
-    from dataclasses import replace
+    from app.learning.schedule_search import CHECKPOINT, ScanResult, constant_scan, search_schedule
 
     target = load_object(ctx.db, job.target_object_id)
     sources = schedule_sources(ctx, job)
@@ -370,16 +368,13 @@ def run_schedule(ctx: PipelineContext, job: JobView) -> None:
 
     checkpoint = ctx.job_dir(job.id) / "schedule-checkpoint"
     with schedule_runner(ctx, job, target.to_dict(), job_gains(job).as_dict()) as run:
-        resuming = (checkpoint / "schedule_search.json").is_file()
-        scan = None if resuming else constant_scan(run, scan_cfg)
+        resuming = (checkpoint / CHECKPOINT).is_file()  # the checkpoint holds the scan (search_schedule reads it too)
+        scan = ScanResult.from_dict(json.loads((checkpoint / CHECKPOINT).read_text())["scan"]) if resuming \
+            else constant_scan(run, scan_cfg)
         jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="schedule", progress=progress("schedule", 0.2),
-                       message="constant scan done" if scan else "resuming the schedule search")
+                       message="resuming the schedule search" if resuming else "constant scan done")
         start, warm = None, None
         if sources:
-            if scan is None:
-                from app.learning.schedule_search import CHECKPOINT, ScanResult
-
-                scan = ScanResult.from_dict(json.loads((checkpoint / CHECKPOINT).read_text())["scan"])
             start, sigma0, warm = warm_start(job, sources, scan, cfg.sigma0)
             cfg = replace(cfg, sigma0=sigma0)
         res = search_schedule(run, cfg, scan_cfg, checkpoint_dir=checkpoint, on_generation=on_generation, scan=scan,
