@@ -17,7 +17,11 @@ search seed) and equal weights, each from the mixture in units of the stable lim
 Also per target: each source's schedule carried alone (zero-shot, limit units, 100 starts) against its
 total Sim (Spearman), and the same against the "transfer" reading: each source's schedule's mean return on
 the scan's 16 starts (SRSA's idea, similarity as predicted zero-shot transfer, from target episodes that
-are not the evaluation's). The sources' schedules are the step-14 searches of their own objects
+are not the evaluation's). A third warm start, added after the first run (its seeds keep their cold, W and
+equal searches): the transfer reading's, the source that did best on the scan's starts carried alone,
+with the step size of all sources' disagreement around it (`schedule_transfer.transfer_start`, what a job
+with `source_reading: transfer` runs). A cold search run here is also evaluated at 240 and 480 episodes
+(Fig. 8's cold curve). The sources' schedules are the step-14 searches of their own objects
 (docs/results/schedule_objects_960*.json: seed 0, the default 960 episodes, the code a job runs).
 Cold searches: the group target A5's five from docs/results/schedule_budget.json (the same scan, seeds
 and evaluation starts); for the other targets run here.
@@ -54,6 +58,7 @@ RESULTS = REPO / "docs/results"
 EVAL_STARTS = 100
 COLD_BUDGET = 960
 WARM_BUDGETS = (0, 48, 144, 288)  # ends of whole generations (48 episodes each)
+COLD_POINTS = (240, 480)  # a cold search run here is also evaluated there (the cold curve of Fig. 8)
 #: a shape outside the presets and the group whose sources it takes (hexagon: one convex section like
 #: group A's; L-shape: a union of two rectangles like group B's)
 OUTSIDE = {"X-hexagon": ("A", "hexagon"), "X-l-shape": ("B", "l-shape")}
@@ -139,9 +144,18 @@ def _cold(name: str, run, scan: ScanResult, env_fn, seed: int, target_name: str)
         point = next(p for p in budget["runs"][seed]["points"] if p["episodes"] == COLD_BUDGET)
         return {"cold_return": point["mean_return"], "cold_schedule": point["schedule"], "cold_from": "schedule_budget.json"}
     t0 = time.perf_counter()
-    res = search_schedule(run, ScheduleSearchConfig(episodes=COLD_BUDGET, seed=seed), scan=scan)
+    points = []
+
+    def on_generation(done: int, _total: int, rec: dict) -> bool:
+        if done in COLD_POINTS:  # the curve of Fig. 8 (scripts' fig8 reads it); the mean, as at 960
+            sched = GainSchedule.from_dict({"parameters": rec["mean_parameters"], "bounds": scan.bounds().to_dict()})
+            points.append({"episodes": done, "mean_return": _evaluate(env_fn, sched), "schedule": rec["mean_parameters"]})
+        return True
+
+    res = search_schedule(run, ScheduleSearchConfig(episodes=COLD_BUDGET, seed=seed), scan=scan,
+                          on_generation=on_generation)
     return {"cold_return": _evaluate(env_fn, res.schedule), "cold_schedule": res.schedule.to_dict()["parameters"],
-            "cold_wall_s": time.perf_counter() - t0, "cold_from": "run here"}
+            "cold_points": points, "cold_wall_s": time.perf_counter() - t0, "cold_from": "run here"}
 
 
 def _warm(run, scan: ScanResult, env_fn, seed: int, start: GainSchedule, sigma0: float, cold_return: float) -> dict:
@@ -170,8 +184,10 @@ def _warm(run, scan: ScanResult, env_fn, seed: int, start: GainSchedule, sigma0:
 
 
 def measure(name: str, seeds: list[int], scan_cfg: ScanConfig = ScanConfig(), cache: Path | None = None,
-            save=None) -> dict:
-    """The target's measure for `seeds`; `save(partial)` after every seed (a long run keeps what it did)."""
+            save=None, existing: dict | None = None) -> dict:
+    """The target's measure for `seeds`; `save(partial)` after every seed (a long run keeps what it did).
+    `existing` is the target's record of an earlier run: its seeds keep their cold, W and equal searches
+    and get only what they lack (the transfer reading's warm start, added after the first run)."""
     target, group = _target(name)
     env_fn = peg_in_hole(target, None)
     library = source_schedules()
@@ -191,16 +207,26 @@ def measure(name: str, seeds: list[int], scan_cfg: ScanConfig = ScanConfig(), ca
         cold_sigma = ScheduleSearchConfig.sigma0
         # each source alone, carried in limit units: zero-shot on the evaluation starts and on the scan's
         scan_seeds = [search_seed(scan_cfg.first_seed + i) for i in range(scan_cfg.starts)]
+        on_scan = tr.transfer_reading(run, sources, bounds, limit, scan_seeds)
         alone = []
         for k, s in enumerate(sources):
             sched = tr.mixture(sources, tr.parameter_weights(tr.one_source_weights(n, k)), bounds, limit)
-            on_scan = float(np.mean([e["return"] for e in run([sched], scan_seeds)[0]]))
-            alone.append({"source": s.name, "zero_shot_return": _evaluate(env_fn, sched), "scan_starts_return": on_scan,
+            alone.append({"source": s.name, "zero_shot_return": _evaluate(env_fn, sched), "scan_starts_return": on_scan[k],
                           "distance": distance[k]})
+        transfer_sched, transfer_sigma, transfer_pick = tr.transfer_start(sources, on_scan, space, limit, cold_sigma)
         equal_start = tr.mixture(sources, tr.parameter_weights(tr.equal_weights(n)), bounds, limit)
         equal_sigma = tr.spread(sources, tr.parameter_weights(tr.equal_weights(n)), space, limit, cold_sigma)
-        runs = []
+        done = {r["seed"]: r for r in (existing or {}).get("runs", [])}
+        runs = [r for s, r in sorted(done.items()) if s not in seeds]
         for seed in seeds:
+            if seed in done:
+                row = done[seed]
+                if "transfer_warm_budget" not in row:
+                    row.update(_transfer_row(run, scan, env_fn, seed, transfer_sched, transfer_sigma,
+                                             sources[transfer_pick].name, row["cold_return"]))
+                runs.append(row)
+                _saved(name, row, t0, save, _record(target, group, sources, scan, sims, alone, runs, t0))
+                continue
             W = tr.parameter_weights(sims[seed]["weights"])
             start = tr.mixture(sources, W, bounds, limit)
             sigma = tr.spread(sources, W, space, limit, cold_sigma)
@@ -219,19 +245,36 @@ def measure(name: str, seeds: list[int], scan_cfg: ScanConfig = ScanConfig(), ca
                    "most_similar_zero_shot_return": alone[int(np.argmax(total))]["zero_shot_return"],
                    "closest_by_geometry": sources[int(np.argmin(distance))].name,
                    "closest_zero_shot_return": alone[int(np.argmin(distance))]["zero_shot_return"],
-                   "spearman_sim_vs_zero_shot": _rho(total, [a["zero_shot_return"] for a in alone])}
+                   "spearman_sim_vs_zero_shot": _rho(total, [a["zero_shot_return"] for a in alone]),
+                   **_transfer_row(run, scan, env_fn, seed, transfer_sched, transfer_sigma, sources[transfer_pick].name,
+                                   cold["cold_return"])}
             runs.append(row)
-            print(f"{name} seed {seed}: cold {row['cold_return']:.2f}, zero-shot {row['zero_shot_return']:.2f}, "
-                  f"warm W {row['warm_budget']}, warm equal {row['equal_warm_budget']} "
-                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
-            record = {"target": target["name"], "group": group, "sources": [s.name for s in sources],
-                      "scan": scan.to_dict(), "similarity_from": sims[0]["from"], "alone": alone, "runs": runs,
-                      "spearman_transfer_reading_vs_zero_shot":
-                          _rho([a["scan_starts_return"] for a in alone], [a["zero_shot_return"] for a in alone]),
-                      "wall_s": time.perf_counter() - t0}
-            if save is not None:
-                save(record)
-    return record
+            _saved(name, row, t0, save, _record(target, group, sources, scan, sims, alone, runs, t0))
+    return _record(target, group, sources, scan, sims, alone, runs, t0)
+
+
+def _transfer_row(run, scan, env_fn, seed, start, sigma, source: str, cold_return: float) -> dict:
+    """The transfer reading's warm start (the source that did best on the scan's starts, alone)."""
+    warm = _warm(run, scan, env_fn, seed, start, sigma, cold_return)
+    return {"transfer_source": source, "transfer_sigma0": sigma, "transfer_warm_budget": warm["warm_budget"],
+            "transfer_warm_points": warm["points"], "transfer_zero_shot_return": warm["points"][0]["mean_return"]}
+
+
+def _record(target, group, sources, scan, sims, alone, runs, t0) -> dict:
+    return {"target": target["name"], "group": group, "sources": [s.name for s in sources],
+            "scan": scan.to_dict(), "similarity_from": sims[0]["from"], "alone": alone,
+            "runs": sorted(runs, key=lambda r: r["seed"]),
+            "spearman_transfer_reading_vs_zero_shot":
+                _rho([a["scan_starts_return"] for a in alone], [a["zero_shot_return"] for a in alone]),
+            "wall_s": time.perf_counter() - t0}
+
+
+def _saved(name: str, row: dict, t0: float, save, record: dict) -> None:
+    print(f"{name} seed {row['seed']}: cold {row['cold_return']:.2f}, zero-shot {row['zero_shot_return']:.2f}, "
+          f"warm W {row['warm_budget']}, warm equal {row['equal_warm_budget']}, "
+          f"warm transfer {row['transfer_warm_budget']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if save is not None:
+        save(record)
 
 
 def _rho(a, b) -> float | None:
@@ -264,6 +307,7 @@ def summary(data: dict) -> dict:
             return float(np.median(b))
 
         mw, me = median_budget("warm_budget"), median_budget("equal_warm_budget")
+        with_transfer = all("transfer_warm_budget" in r for r in runs)
         out[name] = {
             "seeds": len(runs), "median_warm_budget": mw, "median_equal_warm_budget": me,
             "warm_budgets": [r["warm_budget"] for r in runs], "equal_warm_budgets": [r["equal_warm_budget"] for r in runs],
@@ -274,6 +318,12 @@ def summary(data: dict) -> dict:
             "spearman_sim_vs_zero_shot": [r["spearman_sim_vs_zero_shot"] for r in runs],
             "spearman_transfer_reading_vs_zero_shot": t["spearman_transfer_reading_vs_zero_shot"],
         }
+        if with_transfer:
+            out[name].update({
+                "median_transfer_warm_budget": median_budget("transfer_warm_budget"),
+                "transfer_warm_budgets": [r["transfer_warm_budget"] for r in runs],
+                "transfer_source": runs[0]["transfer_source"],
+                "transfer_zero_shot_minus_w": [r["transfer_zero_shot_return"] - r["zero_shot_return"] for r in runs]})
     return out
 
 
@@ -292,6 +342,8 @@ def plot(data: dict, path: Path) -> None:
         rows = {"cold search, 960": [r["cold_return"] for r in t["runs"]],
                 "zero-shot, W": [r["zero_shot_return"] for r in t["runs"]],
                 "zero-shot, equal": [r["equal_warm_points"][0]["mean_return"] for r in t["runs"]],
+                "zero-shot, transfer reading": [r["transfer_zero_shot_return"] for r in t["runs"]
+                                                if "transfer_zero_shot_return" in r],
                 "zero-shot, W, ETCL units": [r["zero_shot_etcl_units_return"] for r in t["runs"]]}
         for a in t["alone"]:
             rows[f"{a['source'].split('-')[0]} alone"] = [a["zero_shot_return"]]
@@ -334,7 +386,8 @@ def main() -> None:
 
     for name in args.targets:
         measure(name, seeds, ScanConfig(starts=args.scan_starts), cache=out.parent / f"similarity_{name}.json",
-                save=lambda rec, name=name: save(name, rec))
+                save=lambda rec, name=name: save(name, rec),
+                existing=data["targets"].get(name))
 
 
 if __name__ == "__main__":

@@ -99,15 +99,43 @@ def mixture(sources: Sequence[SourceSchedule], weights: np.ndarray, bounds: Sche
 
 
 def spread(sources: Sequence[SourceSchedule], weights: np.ndarray, space, target_limit: float,
-           cold_sigma: float, unit: str = "limit") -> float:
+           cold_sigma: float, unit: str = "limit", center: GainSchedule | None = None) -> float:
     """CMA-ES's initial step size from the sources' disagreement: the weighted RMS distance of each
-    source's schedule (carried to the target) from the mixture, in the search's [0, 1] space, kept in
-    [SIGMA_MIN, cold_sigma]. Sources that agree give a narrow start; a lone source gives SIGMA_MIN."""
+    source's schedule (carried to the target) from the mixture (or from `center`, the start the search
+    takes when it is not the mixture), in the search's [0, 1] space, kept in [SIGMA_MIN, cold_sigma].
+    Sources that agree give a narrow start; a lone source gives SIGMA_MIN."""
     bounds = space.bounds
-    mix = space.to_unit(mixture(sources, weights, bounds, target_limit, unit))
+    mix = space.to_unit(center if center is not None else mixture(sources, weights, bounds, target_limit, unit))
     alone = np.ones((1, len(PARAMETERS)))  # one source with all the weight: that source, carried to the target
     w = np.asarray(weights)
     sq = [w[k] * (space.to_unit(mixture([s], alone, bounds, target_limit, unit)) - mix) ** 2
           for k, s in enumerate(sources)]
     rms = float(np.sqrt(np.mean(np.sum(sq, axis=0))))
     return float(np.clip(rms, SIGMA_MIN, cold_sigma))
+
+
+#: how a job reads which sources transfer (`source_reading`): Algorithm 1's W (the paper's), or each
+#: source's schedule tried on the target (SRSA's idea: similarity as predicted zero-shot transfer)
+READINGS = ("similarity", "transfer")
+
+
+def transfer_reading(run, sources: Sequence[SourceSchedule], bounds: ScheduleBounds, target_limit: float,
+                     seeds: Sequence[int]) -> list[float]:
+    """Each source's schedule carried alone to the target, its mean return on the starts `seeds` (the
+    constant scan's: target episodes the search's objective already pays for, never the evaluation's).
+    `run(schedules, seeds)` is an episode runner (`app.learning.schedule_episodes`). Step 15 measured it
+    against Algorithm 1's total Sim as a predictor of each source's held-out zero-shot return
+    (docs/results/transfer_budget.json)."""
+    alone = [mixture([s], np.ones((1, len(PARAMETERS))), bounds, target_limit) for s in sources]
+    return [float(np.mean([e["return"] for e in eps])) for eps in run(alone, list(seeds))]
+
+
+def transfer_start(sources: Sequence[SourceSchedule], scores: Sequence[float], space, target_limit: float,
+                   cold_sigma: float) -> tuple[GainSchedule, float, int]:
+    """The transfer reading's start: the source whose schedule did best on the target's starts, carried
+    alone (SRSA picks one source), and a step size from all sources' disagreement around it."""
+    best = int(np.argmax(scores))
+    start = mixture([sources[best]], np.ones((1, len(PARAMETERS))), space.bounds, target_limit)
+    sigma = spread(sources, parameter_weights(equal_weights(len(sources))), space, target_limit, cold_sigma,
+                   center=start)
+    return start, sigma, best
