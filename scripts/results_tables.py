@@ -25,7 +25,7 @@ def schedules() -> None:
 def fig8() -> None:
     print("\n| group | method | eval return per seed (0-4) | mean | minus best constant (mean) | wins | success |")
     print("|---|---|---|---|---|---|---|")
-    for g, d in per_group("fig8"):
+    for g, d in per_group("fig8_step8"):
         avc = d.get("adaptive_vs_constant")
         if not avc:
             continue
@@ -41,7 +41,7 @@ def fig8() -> None:
     print("\n| group | warm-up mean | threshold (80 %) | episodes per run, direct | WDPD | median direct / WDPD | ratio |")
     print("|---|---|---|---|---|---|---|")
     for g in ("A", "B"):
-        p = R / f"fig8_{g}.json"
+        p = R / f"fig8_step8_{g}.json"
         if not p.is_file() or "step8_threshold_80" not in json.loads(p.read_text())["headline"]:
             continue
         h = json.loads(p.read_text())["headline"]["step8_threshold_80"]
@@ -82,7 +82,7 @@ def paired() -> None:
 
     print("\n| group | pair | difference per seed (0-4) | mean | sd | better on |")
     print("|---|---|---|---|---|---|")
-    for g, d in per_group("fig8"):
+    for g, d in per_group("fig8_step8"):
         ev = {m: s["eval_return"] for m, s in d["summary"].items()}
         for a, b in (("wdpd", "equal"), ("most", "equal"), ("least", "equal"), ("wdpd", "most"), ("most", "least"),
                      ("equal", "direct")):

@@ -61,7 +61,7 @@ def main() -> None:
     use = json.loads((RESULTS_DIR / "wdpd_weights_use.json").read_text())["groups"]
     for g in args.groups:
         t0 = time.perf_counter()
-        fig8 = json.loads((RESULTS_DIR / f"fig8_{g}.json").read_text())
+        fig8 = json.loads((RESULTS_DIR / f"fig8_step8_{g}.json").read_text())
         settings = fig8["settings"]
         cfg = ExperimentConfig(group=g, seeds=settings["seeds"], ddpg=DDPGConfig.from_dict(settings["ddpg"]),
                                eval_starts=100, workers=args.workers)

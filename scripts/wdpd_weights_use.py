@@ -3,7 +3,7 @@
 Eq. 22's actor term, sum_j sum_i W_i^j MSE(pi^j(s), pi_i^j(s)) with sum_i W_i^j = 1, is smallest
 where pi^j(s) is the weighted mean of the teachers, t_W^j(s) = sum_i W_i^j pi_i^j(s). Weights can only
 matter as far as they move that target, and only if the student follows its target. Measured, for each
-group and seed of a fig8 run (docs/results/fig8_<g>.json, agents under data/experiments/<g>/fig8_<m>/):
+group and seed of a fig8 run (docs/results/fig8_step8_<g>.json, agents under data/experiments/<g>/fig8_<m>/):
 
 - eq. 20's weights against uniform: mean |W - 1/n|, the largest W, the normalised entropy per dimension,
   and the critic term's per-source weight sum_j W_i^j (equal weights give 6/n each);
@@ -122,7 +122,7 @@ def main() -> None:
         "groups": json.loads(OUT.read_text()).get("groups", {}) if OUT.is_file() else {}}
     for g in args.groups:
         t0 = time.perf_counter()
-        fig8 = json.loads((RESULTS_DIR / f"fig8_{g}.json").read_text())
+        fig8 = json.loads((RESULTS_DIR / f"fig8_step8_{g}.json").read_text())
         target, _, labels = _labels(g)
         teachers = [load_agent(d) for d in _sources(ExperimentConfig(group=g), labels)]
         env_fn = peg_in_hole(preset(g, target).assembly.to_dict(), None)

@@ -191,8 +191,8 @@ def test_geometry_commands_run_on_the_shipped_examples(blocks, tmp_path: Path):
             assert set(gains) == {"x", "y", "z", "alpha", "beta", "gamma"} and all(v > 0 for v in gains.values())
     assert "<svg" in (tmp_path / "part.svg").read_text()
     assert zipfile.is_zipfile(tmp_path / "runs" / "controller.zip")
-    assert any((tmp_path / "results").glob("fig8_A*"))
-    assert (tmp_path / "results" / "fig7_A.png").is_file()  # fig8 draws fig7 from the similarity it distils with
+    assert any((tmp_path / "results").glob("fig8_step8_A*"))
+    assert (tmp_path / "results" / "fig7_A.png").is_file()  # fig8-step8 draws fig7 from the similarity it distils with
 
 
 def test_cad_commands_on_a_users_files(blocks, tmp_path: Path):

@@ -1,4 +1,4 @@
-"""`refit train`, `refit transfer`, `refit seed build|load`, `refit experiment fig6|fig7|fig8|fig9`."""
+"""`refit train`, `refit transfer`, `refit seed build|load`, `refit experiment fig6|fig7|fig8|fig8-step8|fig9`."""
 
 from __future__ import annotations
 
@@ -233,9 +233,9 @@ def _experiment(name: str):
         episodes: int = typer.Option(120, help="Episodes per run."),
         eval_starts: int = typer.Option(100, help="Seeded starts of each evaluation."),
         workers: int = typer.Option(2, help="Parallel processes."),
-        similarity_samples: int = typer.Option(16, min=1, max=256, help="fig7/fig8: Algorithm 1's start states in contact."),
-        similarity_episodes: int = typer.Option(4, min=1, help="fig7/fig8: zero-action insertions the starts are spread over."),
-        methods: str = typer.Option("wdpd,equal,most,least,direct", help="fig8/fig9: comma-separated methods (direct always runs)."),
+        similarity_samples: int = typer.Option(16, min=1, max=256, help="fig7/fig8-step8: Algorithm 1's start states in contact."),
+        similarity_episodes: int = typer.Option(4, min=1, help="fig7/fig8-step8: zero-action insertions the starts are spread over."),
+        methods: str = typer.Option("wdpd,equal,most,least,direct", help="fig8-step8/fig9: comma-separated methods (direct always runs)."),
         out: Optional[Path] = typer.Option(None, help="Folder for the JSON, PNG and summary (default docs/results)."),
         runs: Optional[Path] = typer.Option(None, help="Folder for the experiment's agents (default data/experiments)."),
     ) -> None:
@@ -264,7 +264,42 @@ def _experiment(name: str):
         print_json({k: data[k] for k in ("headline", "summary") if k in data} or {"written": cfg.results_dir})
 
     command.__doc__ = f"Reproduce the paper's {name} (JSON + PNG under docs/results/)."
+    if name == "fig8-step8":
+        command.__doc__ = "Step 8's Fig. 8: WDPD distilling the seed registry's DDPG agents (fig8_step8_<group>.json)."
     return command
+
+
+def fig8_cmd(
+    group: str = typer.Option("A", help="Preset group A (target A5) or B (target B5)."),
+    seeds: int = typer.Option(5, min=1, help="Seeds 0 .. seeds-1 of every method."),
+    episodes: int = typer.Option(120, min=2, help="Episodes of every DDPG run (warm-up included)."),
+    warmup: Optional[int] = typer.Option(None, help="Warm-up episodes (default DDPG's 10)."),
+    eval_starts: int = typer.Option(100, min=1, help="Held-out starts of every evaluation."),
+    workers: int = typer.Option(2, min=1, max=2, help="Parallel processes (at most 2)."),
+    budget: Optional[Path] = typer.Option(None, help="The transfer measure's JSON (default docs/results/transfer_budget.json)."),
+    out: Optional[Path] = typer.Option(None, help="Folder for the JSON and PNG (default docs/results)."),
+    runs: Optional[Path] = typer.Option(None, help="Folder the DDPG runs are kept in (default data/experiments)."),
+) -> None:
+    """Fig. 8 on this task: cold and warm searches, zero-shot, WDPD with the sources' schedules as
+    teachers (W and equal), direct DDPG and the best constant, on the same held-out starts."""
+    from app.learning.fig8_schedules import Fig8Config, fig8
+
+    if group not in ("A", "B"):
+        fail(f"--group: must be A or B, got {group!r}")
+    where_to = {k: str(v) for k, v in (("results_dir", out), ("runs_dir", runs), ("budget_file", budget)) if v is not None}
+    for v in (out, runs):
+        if v is not None:
+            v.mkdir(parents=True, exist_ok=True)
+    cfg = Fig8Config(group=group, seeds=seeds, ddpg=_ddpg_config(episodes, warmup, 0, "cpu"), eval_starts=eval_starts,
+                     workers=workers, **where_to)
+    try:
+        data = fig8(cfg)
+    except ValueError as exc:
+        fail(str(exc))
+    print_json({"summary": {m: {k: s[k] for k in ("final_return_mean", "above_best_constant", "of")}
+                            for m, s in data["summary"].items()},
+                "best_constant_return": data["best_constant_return"], "paired_w_minus_equal": {
+                    k: v for k, v in data["paired_w_minus_equal"].items() if k != "wdpd_minus_equal_per_seed"}})
 
 
 def register(app: typer.Typer) -> None:
@@ -277,5 +312,6 @@ def register(app: typer.Typer) -> None:
     except ImportError:
         experiment_app = typer.Typer(help="The paper's experiments.", no_args_is_help=True)
         app.add_typer(experiment_app, name="experiment")
-    for name in ("fig6", "fig7", "fig8", "fig9"):
+    for name in ("fig6", "fig7", "fig8-step8", "fig9"):
         experiment_app.command(name)(_experiment(name))
+    experiment_app.command("fig8")(fig8_cmd)

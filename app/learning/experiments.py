@@ -5,10 +5,12 @@
 - fig7: the dimensional similarity weights of the four sources for the target (both normalisations),
   with their intervals and the spread of total Sim between sources against between seeds; fig8
   writes it too, from the similarity runs it distils with.
-- fig8: the five methods (wdpd, equal, most, least, direct), K seeds each; mean and spread; episodes
-  to threshold and the ratio direct / WDPD; final evaluation over 100 seeded starts.
+- fig8-step8 (`fig8_step8`): step 8's Fig. 8, the five methods (wdpd, equal, most, least, direct)
+  distilling the seed registry's DDPG agents, K seeds each; mean and spread; episodes to threshold and
+  the ratio direct / WDPD; final evaluation over 100 seeded starts. Written as fig8_step8_<group>.json
+  and .png; `refit experiment fig8` is now Fig. 8 on this task (app.learning.fig8_schedules).
 - fig9: testing: constant small gains (ETCL x0.5), constant large gains (ETCL x2), and the direct,
-  WDPD and equal agents of fig8's first seed: one episode's force/moment and gain curves each, and
+  WDPD and equal agents of fig8-step8's first seed: one episode's force/moment and gain curves each, and
   evaluation over the seeded starts.
 Source agents come from the seed registry (labels 1-4, or the cuboid for fig6).
 """
@@ -303,7 +305,7 @@ def _methods(cfg: ExperimentConfig) -> list[str]:
     return [m for m in METHODS if m in cfg.methods or m == "direct"]
 
 
-def fig8(cfg: ExperimentConfig) -> dict:
+def fig8_step8(cfg: ExperimentConfig) -> dict:
     target, _, labels = _labels(cfg.group)
     sources = _sources(cfg, labels)
     sims = _similarities(cfg, sources)
@@ -318,8 +320,8 @@ def fig8(cfg: ExperimentConfig) -> dict:
             "constant_baselines": constants, "adaptive_vs_constant": adaptive_vs_constant(runs, constants),
             "curves": curves, "similarity": [without_per_start(s) for s in sims], "runs": runs,
             "settings": {"ddpg": cfg.ddpg.as_dict(), "similarity": asdict(cfg.similarity), "seeds": cfg.seeds}}
-    _write(cfg, "fig8", data)
-    _plot_curves(Path(cfg.results_dir) / f"fig8_{cfg.group}.png", curves,
+    _write(cfg, "fig8_step8", data)
+    _plot_curves(Path(cfg.results_dir) / f"fig8_step8_{cfg.group}.png", curves,
                  f"Fig. 8 ({cfg.group}): five methods, mean +- std over {cfg.seeds} seeds", cfg.ddpg.warmup_episodes)
     return data
 
@@ -421,7 +423,7 @@ def _mean_returns(runs: list[dict]) -> list[float]:
 
 
 def fig9(cfg: ExperimentConfig) -> dict:
-    """Testing (needs fig8's agents of seed 0 under runs_dir)."""
+    """Testing (needs fig8-step8's agents of seed 0 under runs_dir)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -488,4 +490,4 @@ def fig9(cfg: ExperimentConfig) -> dict:
     return data
 
 
-EXPERIMENTS = {"fig6": fig6, "fig7": fig7, "fig8": fig8, "fig9": fig9}
+EXPERIMENTS = {"fig6": fig6, "fig7": fig7, "fig8-step8": fig8_step8, "fig9": fig9}
