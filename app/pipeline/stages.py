@@ -45,6 +45,9 @@ SHIPPED_LABEL = {"policy": "learned policy", "schedule": "gain schedule", "best_
 DEFAULT_SCHEDULE_EPISODES = 960
 #: the search's budget when it starts from the sources' schedules (step 15, docs/results.md "Step 15")
 DEFAULT_WARM_SCHEDULE_EPISODES = 240
+#: which reading of the sources picks the warm start when a job names none (`source_reading`; step 15's
+#: measure, docs/results.md "Step 15": the one whose start reached the cold search's return more often)
+DEFAULT_SOURCE_READING = "similarity"
 NEEDS_SIMILARITY = ("wdpd", "most", "least")
 TEST_TRACE_POINTS = 400
 
@@ -310,15 +313,26 @@ def schedule_sources(ctx: PipelineContext, job: JobView) -> list:
     return out
 
 
-def warm_start(job: JobView, sources: list, scan, cold_sigma: float) -> tuple[Any, float, dict]:
-    """The search's start and step size from the sources' schedules: their mixture in units of each
-    object's stable limit with Algorithm 1's W when the job ran it (else equal weights), and the spread
-    of their disagreement (`app.learning.schedule_transfer`)."""
+def warm_start(job: JobView, sources: list, scan, cold_sigma: float, run=None, scan_cfg=None) -> tuple[Any, float, dict]:
+    """The search's start and step size from the sources' schedules (`app.learning.schedule_transfer`).
+    `source_reading` "similarity": their mixture in units of each object's stable limit with Algorithm
+    1's W when the job ran it (else equal weights), and the spread of their disagreement; "transfer":
+    each source's schedule tried on the scan's starts (`run`, `scan_cfg`), the best one alone as the
+    start and the sources' spread around it."""
     from app.learning import schedule_transfer as tr
-    from app.learning.schedule_search import ParameterSpace
+    from app.learning.schedule_search import ParameterSpace, search_seed
 
     ids = [cid for cid, _ in sources]
     schedules = [s for _, s in sources]
+    space = ParameterSpace(scan.bounds())
+    if (job.params.get("source_reading") or DEFAULT_SOURCE_READING) == "transfer" and run is not None:
+        seeds = [search_seed(scan_cfg.first_seed + i) for i in range(scan_cfg.starts)]
+        scores = tr.transfer_reading(run, schedules, scan.bounds(), scan.stable_limit, seeds)
+        start, sigma0, best = tr.transfer_start(schedules, scores, space, scan.stable_limit, cold_sigma)
+        record = {"from": "sources", "weights": "transfer", "source_controller_ids": ids,
+                  "sources": [s.name for s in schedules], "transfer_returns": scores, "picked": schedules[best].name,
+                  "sigma0": sigma0, "schedule": start.to_dict(), "cold_budget": DEFAULT_SCHEDULE_EPISODES}
+        return start, sigma0, record
     sim = job.result.get("similarity") or {}
     sim_ids = [int(i) for i in sim.get("source_controller_ids", [])]
     if sim.get("weights") and all(i in sim_ids for i in ids):
@@ -328,7 +342,7 @@ def warm_start(job: JobView, sources: list, scan, cold_sigma: float) -> tuple[An
         W, kind = tr.equal_weights(len(ids)), "equal"
     weights = tr.parameter_weights(W)
     start = tr.mixture(schedules, weights, scan.bounds(), scan.stable_limit)
-    sigma0 = tr.spread(schedules, weights, ParameterSpace(scan.bounds()), scan.stable_limit, cold_sigma)
+    sigma0 = tr.spread(schedules, weights, space, scan.stable_limit, cold_sigma)
     record = {"from": "sources", "weights": kind, "source_controller_ids": ids, "sources": [s.name for s in schedules],
               "parameter_weights": weights.tolist(), "sigma0": sigma0, "schedule": start.to_dict(),
               "cold_budget": DEFAULT_SCHEDULE_EPISODES}
@@ -375,7 +389,7 @@ def run_schedule(ctx: PipelineContext, job: JobView) -> None:
                        message="resuming the schedule search" if resuming else "constant scan done")
         start, warm = None, None
         if sources:
-            start, sigma0, warm = warm_start(job, sources, scan, cfg.sigma0)
+            start, sigma0, warm = warm_start(job, sources, scan, cfg.sigma0, run, scan_cfg)
             cfg = replace(cfg, sigma0=sigma0)
         res = search_schedule(run, cfg, scan_cfg, checkpoint_dir=checkpoint, on_generation=on_generation, scan=scan,
                               start=start)

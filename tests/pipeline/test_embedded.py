@@ -11,6 +11,7 @@ import subprocess
 import sys
 import zipfile
 
+import numpy as np
 import pytest
 
 from app.presets import preset
@@ -110,7 +111,8 @@ def test_schedule_search_alone_ships_without_an_agent(embedded):
 def test_the_search_starts_from_the_sources_own_schedules(embedded):
     """Step 15: sources that carry their own searched schedule (as the seed registry's do after `refit
     seed schedules`); a job's search starts from their mixture (equal weights where no Algorithm 1 ran,
-    in units of each object's stable limit), and `schedule_start: cold` from the best constant."""
+    in units of each object's stable limit), `schedule_start: cold` from the best constant, and
+    `source_reading: transfer` from the source whose schedule did best on the scan's starts."""
     with embedded.client(embedded.admin_key) as client:
         objects = {o["name"]: o for o in client.get("/api/v1/objects", params={"limit": 100}).json()["items"]}
         gains = client.get("/api/v1/controllers", params={"kind": "source", "limit": 1}).json()["items"][0]["gains"]
@@ -127,14 +129,16 @@ def test_the_search_starts_from_the_sources_own_schedules(embedded):
         r = client.post("/api/v1/controllers", json=bad)
         assert r.status_code == 422 and "metrics.schedule_search.stable_limit" in r.text
         target = client.post("/api/v1/objects", json=preset("A", 5).assembly.to_dict()).raise_for_status().json()
+        base = {"target_object_id": target["id"], "source_controller_ids": [c["id"] for c in sources], "method": "schedule",
+                "schedule_episodes": 0, "scan_starts": 1, "eval_starts": 2}
+        r = client.post("/api/v1/reconfigurations", json={**base, "source_reading": "nearest"})
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == "source_reading"
         results = {}
-        for start in ("auto", "cold"):
-            job = client.post("/api/v1/reconfigurations", json={
-                "target_object_id": target["id"], "source_controller_ids": [c["id"] for c in sources], "method": "schedule",
-                "schedule_episodes": 0, "scan_starts": 1, "eval_starts": 2, "schedule_start": start}).raise_for_status().json()
+        for key, extra in (("auto", {}), ("cold", {"schedule_start": "cold"}), ("transfer", {"source_reading": "transfer"})):
+            job = client.post("/api/v1/reconfigurations", json={**base, **extra}).raise_for_status().json()
             done = wait_for(client, job["id"], logs=embedded.diagnostics)
             assert done["state"] == "succeeded", done
-            results[start] = done["result"]
+            results[key] = done["result"]
         warm = results["auto"]["schedule"]
         assert warm["start"]["from"] == "sources" and warm["start"]["weights"] == "equal"
         assert warm["start"]["sources"] == ["A2 scheduled", "A4 scheduled"] and warm["start"]["episodes_saved"] == 960
@@ -150,6 +154,12 @@ def test_the_search_starts_from_the_sources_own_schedules(embedded):
         cold = results["cold"]["schedule"]
         assert cold["start"] == {"from": "best_constant"} and not cold["searched"]
         assert "schedule" not in results["cold"]["evaluation"]["baselines"]
+        picked = results["transfer"]["schedule"]["start"]
+        assert picked["weights"] == "transfer" and len(picked["transfer_returns"]) == 2
+        best = picked["sources"][int(np.argmax(picked["transfer_returns"]))]
+        assert picked["picked"] == best
+        # the two sources agree in units of their limits, so the one picked carries the mixture's schedule
+        assert picked["schedule"]["parameters"] == pytest.approx(warm["start"]["schedule"]["parameters"], rel=1e-12)
 
 
 def test_train_a_source_controller_as_a_job(embedded):

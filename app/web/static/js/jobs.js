@@ -162,8 +162,9 @@ const SIMILARITY_WARN = 8;
 export const METHODS = { wdpd: "WDPD (paper)", equal: "equal weights", most: "most similar source", least: "least similar source", direct: "direct training",
   schedule: "gain-schedule search alone" };
 
-/** Form defaults: the demo's budget (app/demo.py: 120 episodes, 960 schedule episodes), a shorter evaluation. */
-const DEFAULTS = { episodes: 120, eval_starts: 50, similarity_samples: 16, schedule_episodes: 960, scan_starts: 16 };
+/** Form defaults: the demo's budget (app/demo.py: 120 episodes), a shorter evaluation; the schedule search's
+ * budget is left to the service (960 episodes from the best constant, 240 from the sources' schedules). */
+const DEFAULTS = { episodes: 120, eval_starts: 50, similarity_samples: 16, scan_starts: 16 };
 
 function newJobForm(objects, sources, rates, onCreated) {
   const target = h("select", { id: "job-target", name: "target_object_id" }, objects.map((o, i) => h("option", { value: o.id, selected: i === objects.length - 1 }, `${o.name} (#${o.id})`)));
@@ -180,7 +181,13 @@ function newJobForm(objects, sources, rates, onCreated) {
   const evalStarts = number("job-eval-starts", "eval_starts", DEFAULTS.eval_starts, 1, 1000, "seeded starts on which every controller is evaluated and the champion chosen");
   const simStarts = number("job-similarity-samples", "similarity_samples", DEFAULTS.similarity_samples, SIMILARITY_MIN, 256,
     "Algorithm 1's start states in contact (wdpd, most, least); more starts narrow the weights' intervals and cost about 1.7 s each per source");
-  const schedEpisodes = number("job-schedule-episodes", "schedule_episodes", DEFAULTS.schedule_episodes, 0, 20000, "episodes of the gain-schedule search (CMA-ES); 0: no search");
+  const schedEpisodes = number("job-schedule-episodes", "schedule_episodes", "", 0, 20000, "episodes of the gain-schedule search (CMA-ES); 0: no search; empty: 240 when it starts from the sources' schedules, 960 from the best constant");
+  schedEpisodes.placeholder = "auto: 240 warm, 960 cold";
+  const select = (id, name, options, title) => h("select", { id, name, title }, options.map(([v, label]) => h("option", { value: v }, label)));
+  const schedStart = select("job-schedule-start", "schedule_start", [["auto", "auto (sources' schedules if they beat their constant)"], ["sources", "every source's schedule"], ["cold", "cold (the best constant)"]],
+    "where the schedule search starts");
+  const reading = select("job-source-reading", "source_reading", [["", "default (measured better)"], ["similarity", "similarity: Algorithm 1's W"], ["transfer", "transfer: each source tried on the scan's starts"]],
+    "how the sources' schedules start the search: the paper's similarity weights, or the source whose schedule did best on the target's scan starts");
   const scanStarts = number("job-scan-starts", "scan_starts", DEFAULTS.scan_starts, 1, 256, "seeded starts per scale of the best-constant scan");
   const simWarn = h("p", { class: "field-error", id: "job-similarity-warning", role: "status" });
   const direct = h("input", { type: "checkbox", id: "job-direct", name: "with_direct_baseline" });
@@ -197,6 +204,7 @@ function newJobForm(objects, sources, rates, onCreated) {
     h("div", { class: "row" }, cell("job-eval-starts", "Evaluation starts", evalStarts), cell("job-similarity-samples", "Similarity starts", simStarts)),
     simWarn,
     h("div", { class: "row" }, cell("job-schedule-episodes", "Schedule episodes", schedEpisodes), cell("job-scan-starts", "Scan starts", scanStarts)),
+    h("div", { class: "row" }, cell("job-schedule-start", "Schedule start", schedStart), cell("job-source-reading", "Source reading", reading)),
     h("label", { class: "check" }, direct, " also train directly on the target (the learning curve's baseline; doubles the training time)"),
     budget, out, h("p", {}, h("button", { type: "submit", id: "job-submit" }, "Start")));
   const preselectSources = () => {
@@ -209,7 +217,9 @@ function newJobForm(objects, sources, rates, onCreated) {
   const body = () => {
     const ids = [...form.querySelectorAll("input[name=source]:checked")].map((i) => Number(i.value));
     const b = { target_object_id: Number(target.value), episodes: Number(episodes.value), seed: Number(seed.value), law: law.value, method: method.value,
-      eval_starts: Number(evalStarts.value), similarity_samples: Number(simStarts.value), schedule_episodes: Number(schedEpisodes.value), scan_starts: Number(scanStarts.value) };
+      eval_starts: Number(evalStarts.value), similarity_samples: Number(simStarts.value), scan_starts: Number(scanStarts.value), schedule_start: schedStart.value };
+    if (schedEpisodes.value !== "") b.schedule_episodes = Number(schedEpisodes.value);
+    if (reading.value) b.source_reading = reading.value;
     if (direct.checked) b.with_direct_baseline = true;
     if (ids.length) b.source_controller_ids = ids;
     return b;

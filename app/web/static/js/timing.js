@@ -16,12 +16,15 @@ export function stagesOf(job) {
 }
 
 /** What a stage's time grows with, for a job's settings (1 for the stages of a fixed cost). */
-function units(stage, p) {
+function units(stage, p, r = {}) {
   const sources = (p.source_controller_ids || []).length || 8;
   switch (stage) {
     case "similarity": return sources * (p.similarity_samples ?? 16);
     case "transfer": case "baseline": case "train": return p.episodes ?? 200;
-    case "schedule": return (p.schedule_episodes ?? 960) + 9 * (p.scan_starts ?? 16);  // the scan: 9 scales
+    case "schedule": {  // the budget the search ran (or the service's default: 240 from sources, 960 cold) + the scan's 9 scales
+      const ran = r.schedule && r.schedule.config ? r.schedule.config.episodes : null;
+      return (p.schedule_episodes ?? ran ?? (p.schedule_start === "cold" ? 960 : 240)) + 9 * (p.scan_starts ?? 16);
+    }
     case "evaluate": return p.eval_starts ?? 100;
     default: return 1;
   }
@@ -37,7 +40,7 @@ export function stageRates(jobs) {
     if (j.state !== "succeeded" || !t) continue;
     for (const [stage, s] of Object.entries(t)) {
       if (typeof s !== "number" || stage.endsWith("_at")) continue;
-      (seen[stage] ||= []).push(s / units(stage, j.params || {}));
+      (seen[stage] ||= []).push(s / units(stage, j.params || {}, j.result || {}));
     }
   }
   return Object.fromEntries(Object.entries(seen).map(([k, v]) => [k, median(v)]));
@@ -59,7 +62,7 @@ export function timeLeft(job, rates) {
   const untimed = [];
   for (const s of stages) {
     if (typeof timings[s] === "number") continue;  // done
-    const full = rates[s] !== undefined ? rates[s] * units(s, p) : null;
+    const full = rates[s] !== undefined ? rates[s] * units(s, p, r) : null;
     if (s === current) {
       const live = r.live && typeof r.live.eta_s === "number" ? r.live.eta_s : null;
       if (live !== null) { seconds += live; continue; }
