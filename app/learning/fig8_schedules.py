@@ -8,6 +8,9 @@ Per group (target A5 or B5, sources labels 1-4) and seed:
   `app.learning.schedule_distillation`), `equal` (the same with W = 1/4) and `direct` (no distillation).
   Each final agent is evaluated on the 100 held-out starts (`evaluate_policy`, `evaluation_seed`).
 - The best constant (the target's constant scan's best scale), evaluated here on the same starts.
+- The distillation targets, evaluated here as they are (`target_wdpd` per seed's W, `target_equal`):
+  per dimension the weighted mean of the teachers' revision factors, the policy at the minimum of the
+  actor term; WDPD's student minus its target separates what DDPG adds from what the weights give.
 - The searches, read from step 15's measure (`docs/results/transfer_budget.json`, the same scan, seeds,
   W and held-out starts): the cold search (960 episodes, with the points on its way where recorded), the
   warm start with W and with equal weights (held-out return at each budget it was evaluated at, until it
@@ -17,7 +20,8 @@ Per group (target A5 or B5, sources labels 1-4) and seed:
 Target episodes, the x axis: a search's are the constant scan's (144: the best constant and the stable
 limit, which both the cold and the warm searches need) plus its search episodes; the best constant's are
 the scan's; direct DDPG's its 120; WDPD's (either weights) the scan's plus its 120, since a source's
-schedule is carried to the target in units of the limit that the scan measures.
+schedule is carried to the target in units of the limit that the scan measures (a distillation target's:
+the scan's).
 
 W is each seed's Algorithm 1 run from the step-9 reruns (`docs/results/fig7_{G}.json`, `per_seed`), the
 W the warm start used; Fig. 7 is drawn from the same runs (`refit experiment fig7`). The sources'
@@ -43,7 +47,8 @@ METHODS = ("wdpd", "equal", "direct")
 LABELS = {"wdpd": "WDPD, W", "equal": "WDPD, equal weights", "direct": "direct DDPG", "cold": "cold search",
           "warm_w": "warm start, W", "warm_equal": "warm start, equal weights", "warm_transfer":
           "warm start, transfer reading", "zero_shot_w": "zero-shot, W (after the scan)",
-          "zero_shot_w_etcl": "zero-shot, W (ETCL units, no scan)", "best_constant": "best constant"}
+          "zero_shot_w_etcl": "zero-shot, W (ETCL units, no scan)", "best_constant": "best constant",
+          "target_wdpd": "distillation target, W (no DDPG)", "target_equal": "distillation target, equal (no DDPG)"}
 
 
 @dataclass
@@ -143,6 +148,12 @@ def ddpg_jobs(cfg: Fig8Config) -> tuple[list[dict], dict]:
                          "eval_starts": cfg.eval_starts, "out": str(base / method / f"seed{seed}")})
     jobs.append({"kind": "constant", "scale": scan.best_scale, "object": obj, "eval_starts": cfg.eval_starts,
                  "out": str(base / "best_constant")})
+    equal = next(j for j in jobs if j.get("method") == "equal")["weights"]
+    for tag, seed, weights in [*(("target_wdpd", s, sims[s]["weights"]) for s in range(cfg.seeds)),
+                               ("target_equal", None, equal)]:
+        jobs.append({"kind": "target", "method": tag, "seed": seed, "object": obj, "teachers": teachers,
+                     "weights": weights, "eval_starts": cfg.eval_starts,
+                     "out": str(base / tag / (f"seed{seed}" if seed is not None else "all"))})
     built = {"target": name, "sources": names, "similarity_from": sim_path.name, "teachers": teachers,
              "scan": {k: v for k, v in record["scan"].items() if k != "rows"}, "weights": [s["weights"] for s in sims]}
     return jobs, built
@@ -167,7 +178,7 @@ def run_job(job: dict) -> dict:
     from app.learning.agent import Agent, save_agent
     from app.learning.envs import peg_in_hole
     from app.learning.evaluation import evaluate_policy
-    from app.learning.schedule_distillation import ScheduleDistillation
+    from app.learning.schedule_distillation import ScheduleDistillation, distillation_target
 
     torch.set_num_threads(1)
     out = Path(job["out"])
@@ -180,6 +191,9 @@ def run_job(job: dict) -> dict:
     if job["kind"] == "constant":
         rec = {"job": key, "evaluation": evaluate_policy(env_fn, GainSchedule.constant(job["scale"]).action,
                                                          job["eval_starts"])}
+    elif job["kind"] == "target":
+        policy = distillation_target([GainSchedule.from_dict(t) for t in job["teachers"]], job["weights"])
+        rec = {"job": key, "evaluation": evaluate_policy(env_fn, policy, job["eval_starts"])}
     else:
         cfg = DDPGConfig.from_dict(job["ddpg"])
         distill = None
@@ -242,13 +256,18 @@ def search_methods(record: dict, seeds: int, budget_dir: Path) -> dict[str, list
     return out
 
 
-def paired(runs: dict[str, list[dict]], record: dict, seeds: int) -> dict:
+def paired(runs: dict[str, list[dict]], targets: dict[str, list[dict]], record: dict, seeds: int) -> dict:
     """W minus equal weights, seed by seed: WDPD's held-out return (with the paired interval over the
-    starts), the warm start's return at 0 search episodes (the mixture itself) and its budget to reach the
-    cold search."""
+    starts), its distillation target's, the warm start's return at 0 search episodes (the mixture itself)
+    and its budget to reach the cold search; how far W is from equal (largest |W_i^j - 1/n|); and each
+    student minus its own distillation target (what the DDPG part of the loss adds)."""
     from app.learning.evaluation import paired_difference
 
     rows = {r["seed"]: r for r in record["runs"]}
+    ret = lambda r: float(r["evaluation"]["mean_return"])  # noqa: E731
+    target_eq = ret(targets["target_equal"][0])
+    target_w = [ret(targets["target_wdpd"][s]) - target_eq for s in range(seeds)]
+    w = [np.asarray(rows[s]["weights"], float) for s in range(seeds)]
     wdpd = [paired_difference(runs["wdpd"][s]["evaluation"], runs["equal"][s]["evaluation"]) for s in range(seeds)]
     start = [rows[s]["warm_points"][0]["mean_return"] - rows[s]["equal_warm_points"][0]["mean_return"]
              for s in range(seeds)]
@@ -261,6 +280,10 @@ def paired(runs: dict[str, list[dict]], record: dict, seeds: int) -> dict:
         "warm_start_wins_at_0": int(sum(x > 0 for x in start)),
         "warm_budget_w": [rows[s]["warm_budget"] for s in range(seeds)],
         "warm_budget_equal": [rows[s]["equal_warm_budget"] for s in range(seeds)],
+        "target_minus_equal_target": target_w, "target_minus_equal_target_mean": float(np.mean(target_w)),
+        "w_largest_distance_from_equal": [float(np.abs(x - 1.0 / len(x)).max()) for x in w],
+        "wdpd_minus_its_target": [ret(runs["wdpd"][s]) - ret(targets["target_wdpd"][s]) for s in range(seeds)],
+        "equal_minus_its_target": [ret(runs["equal"][s]) - target_eq for s in range(seeds)],
     }
 
 
@@ -290,21 +313,26 @@ def fig8(cfg: Fig8Config) -> dict:
     constant = next(r for j, r in zip(jobs, results) if j["kind"] == "constant")
     best = float(constant["evaluation"]["mean_return"])
     runs = {m: [r for j, r in zip(jobs, results) if j.get("method") == m] for m in METHODS}
+    targets = {m: [r for j, r in zip(jobs, results) if j.get("method") == m] for m in ("target_wdpd", "target_equal")}
     scan = int(built["scan"]["episodes"])
     episodes = {"wdpd": scan + cfg.ddpg.episodes, "equal": scan + cfg.ddpg.episodes, "direct": cfg.ddpg.episodes}
     ddpg_points = {m: [[[episodes[m], float(r["evaluation"]["mean_return"])]] for r in rs] for m, rs in runs.items()}
-    methods = {**searches, **ddpg_points, "best_constant": [[[scan, best]]] * cfg.seeds}
+    methods = {**searches, **ddpg_points, "best_constant": [[[scan, best]]] * cfg.seeds,
+               "target_wdpd": [[[scan, float(r["evaluation"]["mean_return"])]] for r in targets["target_wdpd"]],
+               "target_equal": [[[scan, float(targets["target_equal"][0]["evaluation"]["mean_return"])]]] * cfg.seeds}
     rows = {r["seed"]: r for r in record["runs"]}
     data = {
         "about": __doc__.strip().splitlines()[0],
         "group": cfg.group, "target": built["target"], "sources": built["sources"], "seeds": cfg.seeds,
         "held_out_starts": cfg.eval_starts, "scan": built["scan"], "best_constant_scale": built["scan"]["best_scale"],
         "best_constant_return": best, "summary": summarise(methods, best), "paired_w_minus_equal": paired(
-            runs, record, cfg.seeds), "methods": methods,
+            runs, targets, record, cfg.seeds), "methods": methods,
         "ddpg": {m: [{"seed": s, "returns": r["returns"], "evaluation": r["evaluation"], "wall_s": r["wall_s"],
                       "train_wall_s": r["train_wall_s"], "updates": r["updates"]} for s, r in enumerate(rs)]
                  for m, rs in runs.items()},
         "best_constant_evaluation": constant["evaluation"],
+        "distillation_targets": {"wdpd": [r["evaluation"] for r in targets["target_wdpd"]],
+                                 "equal": targets["target_equal"][0]["evaluation"]},
         "weights": built["weights"],
         "weights_equal_transfer_budget": all(rows[s]["weights"] == built["weights"][s] for s in range(cfg.seeds)),
         "similarity_from": built["similarity_from"], "teachers": built["teachers"],
@@ -319,7 +347,8 @@ def fig8(cfg: Fig8Config) -> dict:
 
 def plot(data: dict, path: Path) -> None:
     """Left: held-out return against target episodes, per method (a line per seed, the mean as a large
-    marker at its mean episodes); middle: the DDPG runs' training curves; right: W - equal per seed."""
+    marker at its mean episodes; a value below the axis is drawn on it, with its number); middle: the DDPG
+    runs' training curves; right: W - equal per seed."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -327,47 +356,69 @@ def plot(data: dict, path: Path) -> None:
 
     from app.learning.evaluation import moving_average
 
-    fig, (ax, ax2, ax3) = plt.subplots(1, 3, figsize=(17, 5.2), gridspec_kw={"width_ratios": [5, 3, 2.4]})
-    colours = dict(zip(LABELS, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 2))
+    fig, (ax, ax2, ax3) = plt.subplots(1, 3, figsize=(18, 6.4), gridspec_kw={"width_ratios": [5, 3, 3]})
+    cycle = plt.get_cmap("tab20").colors
+    colours = {m: cycle[2 * k % 20 + (k >= 10)] for k, m in enumerate(LABELS)}
     markers = {"cold": "o", "warm_w": "s", "warm_equal": "D", "warm_transfer": "v", "zero_shot_w": "P",
-               "zero_shot_w_etcl": "X", "wdpd": "^", "equal": "<", "direct": ">", "best_constant": "*"}
+               "zero_shot_w_etcl": "X", "wdpd": "^", "equal": "<", "direct": ">", "best_constant": "*",
+               "target_wdpd": "h", "target_equal": "H"}
+    others = [p[1] for m, per_seed in data["methods"].items() if m != "direct" for pts in per_seed for p in pts]
+    lo, hi = min(others) - 1.5, max(max(others), *(p[1] for pts in data["methods"]["direct"] for p in pts)) + 0.5
     for m, per_seed in data["methods"].items():
         c = colours[m]
         for pts in per_seed:
             p = np.asarray(pts, float)
-            ax.plot(p[:, 0], p[:, 1], color=c, alpha=0.35, lw=0.8, marker=markers[m], ms=3)
+            ax.plot(p[:, 0], np.maximum(p[:, 1], lo), color=c, alpha=0.4, lw=0.8, marker=markers[m], ms=3)
         last = np.asarray([pts[-1] for pts in per_seed], float)
-        ax.scatter(last[:, 0].mean(), last[:, 1].mean(), color=c, marker=markers[m], s=90, edgecolor="k",
-                   zorder=5, label=f"{LABELS[m]}: {last[:, 1].mean():.2f}")
+        x, y = last[:, 0].mean(), last[:, 1].mean()
+        ax.scatter(x, max(y, lo), color=c, marker=markers[m], s=90, edgecolor="k", zorder=5,
+                   label=f"{LABELS[m]}: {y:.2f}")
+        if y < lo:
+            ax.annotate(f"{LABELS[m]}\n{y:.1f} (below the axis)", (x, lo), xytext=(8, 12), textcoords="offset points",
+                        fontsize=7)
+    ax.set_ylim(lo - 0.3, hi)
+    ax.set_xscale("symlog", linthresh=100, linscale=0.6)  # the 0-300 episodes of most methods, and the cold 1,104
+    ax.set_xticks([0, 50, 100, 144, 264, 500, 1000], ["0", "50", "100", "144", "264", "500", "1000"])
+    ax.set_xlim(-10, 1400)
     ax.axhline(data["best_constant_return"], color=colours["best_constant"], ls=":", lw=1)
     ax.set_xlabel("target episodes (the scan's 144 counted where a method needs it)")
     ax.set_ylabel(f"held-out mean return ({data['held_out_starts']} starts), higher is better")
-    ax.set_title(f"{data['target']}: final of each method, mean over {data['seeds']} seeds (lines: per seed)",
-                 fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title(f"{data['target']}: each method's final, mean over {data['seeds']} seeds (large marker; "
+                 f"small: per seed, lines: a search's way)", fontsize=9)
+    tail = []
     for m, runs in data["ddpg"].items():
         curves = np.array([moving_average(r["returns"]) for r in runs])
         x = np.arange(1, curves.shape[1] + 1)
         mean, std = curves.mean(0), curves.std(0)
+        tail.append(mean[min(len(mean) - 1, data["settings"]["ddpg"]["warmup_episodes"] + 10):])
         ax2.plot(x, mean, color=colours[m], label=LABELS[m])
         ax2.fill_between(x, mean - std, mean + std, color=colours[m], alpha=0.15)
     ax2.axhline(data["best_constant_return"], color=colours["best_constant"], ls=":", lw=1,
                 label="best constant (held-out)")
     ax2.axvline(data["settings"]["ddpg"]["warmup_episodes"], color="grey", ls=":", lw=1)
-    ax2.set_xlabel("DDPG episode")
-    ax2.set_ylabel("training return (moving average of 10)")
+    span = np.concatenate(tail)
+    ax2.set_ylim(min(span.min(), data["best_constant_return"]) - 3, max(span.max(), data["best_constant_return"]) + 2)
+    ax2.set_xlabel("DDPG episode (warm-up: random actions, below the axis)")
+    ax2.set_ylabel("training return (moving average of 10, with exploration noise)")
     ax2.set_title("DDPG training, mean +- std over seeds", fontsize=9)
     ax2.legend(fontsize=7)
     p = data["paired_w_minus_equal"]
-    lines = ["W - equal, held-out return", "", "seed  WDPD    warm@0  budget W/eq"]
+    n = len(p["seeds"])
+    lines = ["W - equal weights, held-out return", "", "seed  WDPD   target  warm@0  budget W/eq"]
     for k, s in enumerate(p["seeds"]):
         bw, be = (("-" if b is None else str(b)) for b in (p["warm_budget_w"][k], p["warm_budget_equal"][k]))
-        lines.append(f"{s:>4}  {p['wdpd_minus_equal'][k]:+6.2f}  {p['warm_start_minus_equal_at_0'][k]:+6.2f}  {bw}/{be}")
-    lines += ["", f"mean  {p['wdpd_minus_equal_mean']:+6.2f}  {p['warm_start_minus_equal_at_0_mean']:+6.2f}",
-              f"W better: WDPD {p['wdpd_wins']}/{len(p['seeds'])}, warm {p['warm_start_wins_at_0']}/{len(p['seeds'])}",
-              "", "budget: search episodes to reach", "the cold search (- = not reached)"]
+        lines.append(f"{s:>4}  {p['wdpd_minus_equal'][k]:+5.2f}  {p['target_minus_equal_target'][k]:+6.2f}  "
+                     f"{p['warm_start_minus_equal_at_0'][k]:+6.2f}  {bw}/{be}")
+    lines += [f"mean  {p['wdpd_minus_equal_mean']:+5.2f}  {p['target_minus_equal_target_mean']:+6.2f}  "
+              f"{p['warm_start_minus_equal_at_0_mean']:+6.2f}",
+              f"W better: WDPD {p['wdpd_wins']}/{n}, warm@0 {p['warm_start_wins_at_0']}/{n}", "",
+              "target: the distillation target run as", "it is (teachers' weighted mean, no DDPG)",
+              "warm@0: the warm start's mixture itself", "budget: search episodes to reach the",
+              "cold search's return (- = not reached)"]
     ax3.axis("off")
     ax3.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=8, transform=ax3.transAxes)
+    ax3.legend(*ax.get_legend_handles_labels(), loc="lower left", fontsize=7, title="left panel: mean final",
+               title_fontsize=7)
     fig.suptitle(f"Fig. 8 on this task ({data['group']}): the sources' schedules as search start, as WDPD "
                  f"teachers, against direct DDPG and the best constant", fontsize=10)
     fig.tight_layout()

@@ -22,7 +22,7 @@ WDPD gained +0.95 (A) and +0.30 (B) on 5 of 5 seeds each, equal weights +0.63 (A
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -35,6 +35,19 @@ def carried(source: SourceSchedule, bounds: ScheduleBounds, target_limit: float)
     """A source's schedule alone, carried to the target in units of the stable limit (`mixture` with
     all the weight on it): the teacher the target's student is distilled towards."""
     return mixture([source], np.ones((1, len(PARAMETERS))), bounds, target_limit)
+
+
+def distillation_target(schedules: Sequence[GainSchedule], weights: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """The policy at the actor term's minimum: per dimension j, the teachers' revision factors weighted by
+    W_i^j / sum_i W_i^j. What the student is pulled towards, run as it is (no DDPG): it separates what the
+    weights do from what the DDPG part of the loss does."""
+    w = np.asarray(weights, dtype=float)
+    w = w / np.where(w.sum(axis=0) > 0, w.sum(axis=0), 1.0)
+
+    def act(observation: np.ndarray) -> np.ndarray:
+        return np.einsum("ij,ij->j", w, np.stack([s.action(observation) for s in schedules])).astype(np.float32)
+
+    return act
 
 
 class ScheduleTeacher(torch.nn.Module):

@@ -70,16 +70,18 @@ def test_fig8_smoke_writes_json_and_png_and_reuses_its_runs(small_budget: Path, 
     written = json.loads(path.read_text())
     assert (tmp_path / "results" / "fig8_A.png").stat().st_size > 10_000
     assert str(REPO) not in path.read_text() and str(tmp_path) not in path.read_text()
-    assert set(written["summary"]) >= {*METHODS, "cold", "warm_w", "warm_equal", "zero_shot_w", "zero_shot_w_etcl",
-                                       "best_constant"}
+    assert set(written["summary"]) == {*METHODS, "cold", "warm_w", "warm_equal", "zero_shot_w", "zero_shot_w_etcl",
+                                       "best_constant", "target_wdpd", "target_equal"}
     assert written["weights_equal_transfer_budget"] is True
     assert written["summary"]["wdpd"]["target_episodes"] == [written["scan"]["episodes"] + 2]
     assert written["summary"]["direct"]["target_episodes"] == [2]
     p = written["paired_w_minus_equal"]
     assert p["wdpd_minus_equal"][0] == pytest.approx(written["ddpg"]["wdpd"][0]["evaluation"]["mean_return"]
                                                      - written["ddpg"]["equal"][0]["evaluation"]["mean_return"])
+    assert p["target_minus_equal_target"][0] == pytest.approx(written["distillation_targets"]["wdpd"][0]["mean_return"]
+                                                              - written["distillation_targets"]["equal"]["mean_return"])
     assert data["cached_runs"] == 0
-    assert fig8(cfg)["cached_runs"] == len(METHODS) + 1  # a rerun only assembles
+    assert fig8(cfg)["cached_runs"] == len(METHODS) + 3  # a rerun only assembles (+ best constant, 2 targets)
 
 
 def test_fig8_refuses_a_measure_without_the_seeds(small_budget: Path, tmp_path: Path):

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from app.control.schedule import GainSchedule, ScheduleBounds
-from app.learning.schedule_distillation import ScheduleDistillation, ScheduleTeacher, carried
+from app.learning.schedule_distillation import ScheduleDistillation, ScheduleTeacher, carried, distillation_target
 from app.learning.schedule_transfer import SourceSchedule
 
 BOUNDS = ScheduleBounds(scale_min=0.05, scale_max=1.0)
@@ -50,6 +50,8 @@ def test_actor_term_is_eq22s_and_its_minimum_the_weighted_mean_of_the_teachers()
     for eps in (0.05, -0.05):
         assert float(d.actor_term(obs, best)) < float(d.actor_term(obs, best + eps))
     assert float(d.critic_term(obs, pi, torch.zeros(64))) == 0.0
+    policy = distillation_target(schedules, w)  # that minimum, run as a policy on one observation at a time
+    np.testing.assert_allclose(np.stack([policy(o) for o in obs.numpy()]), best.numpy(), atol=1e-6)
     with pytest.raises(ValueError, match="weights"):
         ScheduleDistillation(schedules, w[:2], omega_a=2.0)
 
