@@ -304,6 +304,8 @@ def fig8(cfg: Fig8Config) -> dict:
     """Run (or reuse) the DDPG part, then assemble with the transfer measure's searches: JSON + PNG."""
     if cfg.group not in ("A", "B"):
         raise ValueError(f"group: A or B, got {cfg.group!r}")
+    from app.learning.evaluation import paired_difference
+
     jobs, built = ddpg_jobs(cfg)
     t0 = time.perf_counter()
     results = _pool_map(run_job, jobs, cfg.workers, f"fig8 {cfg.group}")
@@ -331,6 +333,8 @@ def fig8(cfg: Fig8Config) -> dict:
                       "train_wall_s": r["train_wall_s"], "updates": r["updates"]} for s, r in enumerate(rs)]
                  for m, rs in runs.items()},
         "best_constant_evaluation": constant["evaluation"],
+        "ddpg_vs_best_constant": {m: [paired_difference(r["evaluation"], constant["evaluation"]) for r in rs]
+                                  for m, rs in runs.items()},
         "distillation_targets": {"wdpd": [r["evaluation"] for r in targets["target_wdpd"]],
                                  "equal": targets["target_equal"][0]["evaluation"]},
         "weights": built["weights"],

@@ -73,6 +73,7 @@ def test_fig8_smoke_writes_json_and_png_and_reuses_its_runs(small_budget: Path, 
     assert set(written["summary"]) == {*METHODS, "cold", "warm_w", "warm_equal", "zero_shot_w", "zero_shot_w_etcl",
                                        "best_constant", "target_wdpd", "target_equal"}
     assert written["weights_equal_transfer_budget"] is True
+    assert set(written["ddpg_vs_best_constant"]) == set(METHODS)
     assert written["summary"]["wdpd"]["target_episodes"] == [written["scan"]["episodes"] + 2]
     assert written["summary"]["direct"]["target_episodes"] == [2]
     p = written["paired_w_minus_equal"]
