@@ -45,8 +45,10 @@ SHIPPED_LABEL = {"policy": "learned policy", "schedule": "gain schedule", "best_
 DEFAULT_SCHEDULE_EPISODES = 960
 #: the search's budget when it starts from the sources' schedules (step 15, docs/results.md "Step 15")
 DEFAULT_WARM_SCHEDULE_EPISODES = 240
-#: which reading of the sources picks the warm start when a job names none (`source_reading`; step 15's
-#: measure, docs/results.md "Step 15": the one whose start reached the cold search's return more often)
+#: which reading of the sources picks the warm start when a job names none (`source_reading`). The rule,
+#: fixed before the run of step 15's transfer measure (docs/results.md "Step 15"): the reading whose warm
+#: start has the smaller mean warm budget over the 20 target-seeds (one that never reaches the cold
+#: search's return counts as 289, one past the largest budget tried); a tie keeps the paper's.
 DEFAULT_SOURCE_READING = "similarity"
 NEEDS_SIMILARITY = ("wdpd", "most", "least")
 TEST_TRACE_POINTS = 400
