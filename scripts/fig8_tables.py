@@ -35,7 +35,8 @@ def main() -> None:
             s = d["summary"][m]
             eps = sorted(set(s["target_episodes"]))
             eps_txt = str(eps[0]) if len(eps) == 1 else f"{eps[0]}-{eps[-1]}"
-            print(f"| {s['label']} | {eps_txt} | " + " | ".join(f"{v:.2f}" for v in s["final_return"])
+            by_seed = dict(zip(s.get("seeds", range(n)), s["final_return"]))
+            print(f"| {s['label']} | {eps_txt} | " + " | ".join(f"{by_seed[k]:.2f}" if k in by_seed else "-" for k in range(n))
                   + f" | {s['final_return_mean']:.2f} | {s['above_best_constant']}/{s['of']} |")
         p = d["paired_w_minus_equal"]
         scan = d["scan"]["episodes"]
@@ -45,14 +46,16 @@ def main() -> None:
 
         budgets = ", ".join(f"{budget(w, pw)}/{budget(e, pe)}" for w, e, pw, pe in zip(
             p["warm_budget_w"], p["warm_budget_equal"], d["methods"]["warm_w"], d["methods"]["warm_equal"]))
-        print(f"\nW - equal, paired by seed (0-{n - 1}):\n")
+        if not d.get("complete", True):
+            print(f"\n(searches of seeds {d['search_seeds']} only: the transfer measure lacks {d['search_seeds_missing']})")
+        print(f"\nW - equal, paired by seed (0-{n - 1}; the warm start's of seeds {p.get('search_seeds', list(range(n)))}):\n")
         print("| | per seed | mean | W better |\n|---|---|---|---|")
         print(f"| WDPD (held-out return) | {signed(p['wdpd_minus_equal'])} | {p['wdpd_minus_equal_mean']:+.2f} | "
               f"{p['wdpd_wins']}/{n} |")
         print(f"| distillation target (no DDPG) | {signed(p['target_minus_equal_target'])} | "
               f"{p['target_minus_equal_target_mean']:+.2f} | {sum(x > 0 for x in p['target_minus_equal_target'])}/{n} |")
         print(f"| warm start at 0 search episodes | {signed(p['warm_start_minus_equal_at_0'])} | "
-              f"{p['warm_start_minus_equal_at_0_mean']:+.2f} | {p['warm_start_wins_at_0']}/{n} |")
+              f"{p['warm_start_minus_equal_at_0_mean']:+.2f} | {p['warm_start_wins_at_0']}/{len(p['warm_budget_w'])} |")
         print(f"| warm budget W / equal (episodes) | {budgets} | | |")
         ivs = [w["interval_90"] for w in p["wdpd_minus_equal_per_seed"]]
         print(f"\nWDPD W - equal, 90 % intervals over the starts: "

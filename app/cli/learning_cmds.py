@@ -279,6 +279,7 @@ def fig8_cmd(
     budget: Optional[Path] = typer.Option(None, help="The transfer measure's JSON (default docs/results/transfer_budget.json)."),
     out: Optional[Path] = typer.Option(None, help="Folder for the JSON and PNG (default docs/results)."),
     runs: Optional[Path] = typer.Option(None, help="Folder the DDPG runs are kept in (default data/experiments)."),
+    partial: bool = typer.Option(False, help="Assemble with the searches of the seeds the transfer measure holds so far."),
 ) -> None:
     """Fig. 8 on this task: cold and warm searches, zero-shot, WDPD with the sources' schedules as
     teachers (W and equal), direct DDPG and the best constant, on the same held-out starts."""
@@ -291,12 +292,13 @@ def fig8_cmd(
         if v is not None:
             v.mkdir(parents=True, exist_ok=True)
     cfg = Fig8Config(group=group, seeds=seeds, ddpg=_ddpg_config(episodes, warmup, 0, "cpu"), eval_starts=eval_starts,
-                     workers=workers, **where_to)
+                     workers=workers, partial=partial, **where_to)
     try:
         data = fig8(cfg)
     except ValueError as exc:
         fail(str(exc))
-    print_json({"summary": {m: {k: s[k] for k in ("final_return_mean", "above_best_constant", "of")}
+    print_json({"complete": data["complete"], "search_seeds_missing": data["search_seeds_missing"],
+                "summary": {m: {k: s[k] for k in ("final_return_mean", "above_best_constant", "of")}
                             for m, s in data["summary"].items()},
                 "best_constant_return": data["best_constant_return"], "paired_w_minus_equal": {
                     k: v for k, v in data["paired_w_minus_equal"].items() if k != "wdpd_minus_equal_per_seed"}})

@@ -77,6 +77,9 @@ class Fig8Config:
     """Where fig8_<group>.json and .png go."""
     runs_dir: str = str(RUNS_DIR)
     """Where the DDPG runs are kept (under fig8/<group>/)."""
+    partial: bool = False
+    """Assemble with the searches of the seeds the transfer measure holds so far (`complete` false, the
+    others listed in `search_seeds_missing`) instead of refusing."""
 
 
 def _target(group: str) -> tuple[str, dict]:
@@ -231,18 +234,21 @@ def _cold_points(row: dict, seed: int, budget_dir: Path) -> list[dict]:
     return [*pts, {"episodes": row["cold_budget"], "mean_return": row["cold_return"]}]
 
 
-def search_methods(record: dict, seeds: int, budget_dir: Path) -> dict[str, list[list[list[float]]]]:
-    """Per search method, per seed, [target episodes, held-out return] points from the transfer measure.
-    Raises ValueError naming the seeds the record does not hold yet."""
+def search_methods(record: dict, seeds: int, budget_dir: Path, partial: bool = False
+                   ) -> tuple[dict[str, list[list[list[float]]]], list[int]]:
+    """Per search method, per seed, [target episodes, held-out return] points from the transfer measure,
+    and the seeds they are of. Raises ValueError naming the seeds the record does not hold yet, unless
+    `partial` (then the seeds it holds; at least one)."""
     rows = {r["seed"]: r for r in record["runs"]}
     missing = [s for s in range(seeds) if s not in rows]
-    if missing:
+    if missing and (not partial or len(missing) == seeds):
         raise ValueError(f"transfer_budget.json: target {record['target']} lacks seeds "
                          f"{', '.join(map(str, missing))} (has {sorted(rows)}); the DDPG runs are kept, rerun "
-                         f"this once scripts/transfer_budget.py has measured them")
+                         f"this once scripts/transfer_budget.py has measured them (or with --partial)")
+    present = [s for s in range(seeds) if s in rows]
     scan = int(record["scan"]["episodes"])
     out: dict[str, list] = {k: [] for k in ("cold", "warm_w", "warm_equal", "zero_shot_w", "zero_shot_w_etcl")}
-    for s in range(seeds):
+    for s in present:
         r = rows[s]
         out["cold"].append(_points(_cold_points(r, s, budget_dir), scan))
         out["warm_w"].append(_points(r["warm_points"], scan))
@@ -251,35 +257,37 @@ def search_methods(record: dict, seeds: int, budget_dir: Path) -> dict[str, list
         out["zero_shot_w_etcl"].append([[0, float(r["zero_shot_etcl_units_return"])]])
         if "transfer_warm_points" in r:
             out.setdefault("warm_transfer", []).append(_points(r["transfer_warm_points"], scan))
-    if len(out.get("warm_transfer", [])) not in (0, seeds):
+    if len(out.get("warm_transfer", [])) not in (0, len(present)):
         out.pop("warm_transfer")  # only on some seeds: not a method of this figure
-    return out
+    return out, present
 
 
-def paired(runs: dict[str, list[dict]], targets: dict[str, list[dict]], record: dict, seeds: int) -> dict:
+def paired(runs: dict[str, list[dict]], targets: dict[str, list[dict]], weights: list, rows: dict[int, dict],
+           search_seeds: list[int]) -> dict:
     """W minus equal weights, seed by seed: WDPD's held-out return (with the paired interval over the
     starts), its distillation target's, the warm start's return at 0 search episodes (the mixture itself)
     and its budget to reach the cold search; how far W is from equal (largest |W_i^j - 1/n|); and each
-    student minus its own distillation target (what the DDPG part of the loss adds)."""
+    student minus its own distillation target (what the DDPG part of the loss adds). The warm start's
+    entries are of `search_seeds` (the seeds the transfer measure holds), the others of every seed."""
     from app.learning.evaluation import paired_difference
 
-    rows = {r["seed"]: r for r in record["runs"]}
+    seeds = len(runs["wdpd"])
     ret = lambda r: float(r["evaluation"]["mean_return"])  # noqa: E731
     target_eq = ret(targets["target_equal"][0])
     target_w = [ret(targets["target_wdpd"][s]) - target_eq for s in range(seeds)]
-    w = [np.asarray(rows[s]["weights"], float) for s in range(seeds)]
+    w = [np.asarray(x, float) for x in weights]
     wdpd = [paired_difference(runs["wdpd"][s]["evaluation"], runs["equal"][s]["evaluation"]) for s in range(seeds)]
     start = [rows[s]["warm_points"][0]["mean_return"] - rows[s]["equal_warm_points"][0]["mean_return"]
-             for s in range(seeds)]
+             for s in search_seeds]
     d = [w["mean_difference"] for w in wdpd]
     return {
-        "seeds": list(range(seeds)),
+        "seeds": list(range(seeds)), "search_seeds": list(search_seeds),
         "wdpd_minus_equal": d, "wdpd_minus_equal_mean": float(np.mean(d)), "wdpd_wins": int(sum(x > 0 for x in d)),
         "wdpd_minus_equal_per_seed": wdpd,
         "warm_start_minus_equal_at_0": start, "warm_start_minus_equal_at_0_mean": float(np.mean(start)),
         "warm_start_wins_at_0": int(sum(x > 0 for x in start)),
-        "warm_budget_w": [rows[s]["warm_budget"] for s in range(seeds)],
-        "warm_budget_equal": [rows[s]["equal_warm_budget"] for s in range(seeds)],
+        "warm_budget_w": [rows[s]["warm_budget"] for s in search_seeds],
+        "warm_budget_equal": [rows[s]["equal_warm_budget"] for s in search_seeds],
         "target_minus_equal_target": target_w, "target_minus_equal_target_mean": float(np.mean(target_w)),
         "w_largest_distance_from_equal": [float(np.abs(x - 1.0 / len(x)).max()) for x in w],
         "wdpd_minus_its_target": [ret(runs["wdpd"][s]) - ret(targets["target_wdpd"][s]) for s in range(seeds)],
@@ -287,13 +295,13 @@ def paired(runs: dict[str, list[dict]], targets: dict[str, list[dict]], record: 
     }
 
 
-def summarise(methods: dict[str, list[list[list[float]]]], best: float) -> dict:
-    """Per method: the last point of each seed (its final held-out return) and its target episodes, the
-    mean over seeds, and the difference to the best constant."""
+def summarise(methods: dict[str, list[list[list[float]]]], best: float, seeds: dict[str, list[int]]) -> dict:
+    """Per method: the last point of each of its seeds (`seeds[m]`: its final held-out return) and its
+    target episodes, the mean over seeds, and the difference to the best constant."""
     out = {}
     for m, per_seed in methods.items():
         final = [float(p[-1][1]) for p in per_seed]
-        out[m] = {"label": LABELS[m], "final_return": final, "final_return_mean": float(np.mean(final)),
+        out[m] = {"label": LABELS[m], "seeds": seeds[m], "final_return": final, "final_return_mean": float(np.mean(final)),
                   "target_episodes": [int(p[-1][0]) for p in per_seed],
                   "minus_best_constant": [f - best for f in final],
                   "above_best_constant": int(sum(f > best for f in final)), "of": len(final)}
@@ -311,7 +319,7 @@ def fig8(cfg: Fig8Config) -> dict:
     results = _pool_map(run_job, jobs, cfg.workers, f"fig8 {cfg.group}")
     wall = time.perf_counter() - t0
     record = _budget_record(cfg, built["target"])
-    searches = search_methods(record, cfg.seeds, Path(cfg.budget_file).parent)
+    searches, search_seeds = search_methods(record, cfg.seeds, Path(cfg.budget_file).parent, cfg.partial)
     constant = next(r for j, r in zip(jobs, results) if j["kind"] == "constant")
     best = float(constant["evaluation"]["mean_return"])
     runs = {m: [r for j, r in zip(jobs, results) if j.get("method") == m] for m in METHODS}
@@ -327,8 +335,12 @@ def fig8(cfg: Fig8Config) -> dict:
         "about": __doc__.strip().splitlines()[0],
         "group": cfg.group, "target": built["target"], "sources": built["sources"], "seeds": cfg.seeds,
         "held_out_starts": cfg.eval_starts, "scan": built["scan"], "best_constant_scale": built["scan"]["best_scale"],
-        "best_constant_return": best, "summary": summarise(methods, best), "paired_w_minus_equal": paired(
-            runs, targets, record, cfg.seeds), "methods": methods,
+        "complete": search_seeds == list(range(cfg.seeds)), "search_seeds": search_seeds,
+        "search_seeds_missing": [s for s in range(cfg.seeds) if s not in search_seeds],
+        "best_constant_return": best,
+        "summary": summarise(methods, best, {m: search_seeds if m in searches else list(range(cfg.seeds))
+                                             for m in methods}),
+        "paired_w_minus_equal": paired(runs, targets, built["weights"], rows, search_seeds), "methods": methods,
         "ddpg": {m: [{"seed": s, "returns": r["returns"], "evaluation": r["evaluation"], "wall_s": r["wall_s"],
                       "train_wall_s": r["train_wall_s"], "updates": r["updates"]} for s, r in enumerate(rs)]
                  for m, rs in runs.items()},
@@ -338,7 +350,7 @@ def fig8(cfg: Fig8Config) -> dict:
         "distillation_targets": {"wdpd": [r["evaluation"] for r in targets["target_wdpd"]],
                                  "equal": targets["target_equal"][0]["evaluation"]},
         "weights": built["weights"],
-        "weights_equal_transfer_budget": all(rows[s]["weights"] == built["weights"][s] for s in range(cfg.seeds)),
+        "weights_equal_transfer_budget": all(rows[s]["weights"] == built["weights"][s] for s in search_seeds),
         "similarity_from": built["similarity_from"], "teachers": built["teachers"],
         "settings": {"ddpg": cfg.ddpg.as_dict(), "omega_a": cfg.omega_a, "critic_term": "omitted (a schedule has no Q)",
                      "budget_file": Path(cfg.budget_file).name, "workers": cfg.workers},
@@ -387,7 +399,7 @@ def plot(data: dict, path: Path) -> None:
     ax.axhline(data["best_constant_return"], color=colours["best_constant"], ls=":", lw=1)
     ax.set_xlabel("target episodes (the scan's 144 counted where a method needs it)")
     ax.set_ylabel(f"held-out mean return ({data['held_out_starts']} starts), higher is better")
-    ax.set_title(f"{data['target']}: each method's final, mean over {data['seeds']} seeds (large marker; "
+    ax.set_title(f"{data['target']}: each method's final, mean over its seeds (large marker; "
                  f"small: per seed, lines: a search's way)", fontsize=9)
     tail = []
     for m, runs in data["ddpg"].items():
@@ -409,13 +421,17 @@ def plot(data: dict, path: Path) -> None:
     p = data["paired_w_minus_equal"]
     n = len(p["seeds"])
     lines = ["W - equal weights, held-out return", "", "seed  WDPD   target  warm@0  budget W/eq"]
+    searched = {s: k for k, s in enumerate(p["search_seeds"])}
     for k, s in enumerate(p["seeds"]):
-        bw, be = (("-" if b is None else str(b)) for b in (p["warm_budget_w"][k], p["warm_budget_equal"][k]))
-        lines.append(f"{s:>4}  {p['wdpd_minus_equal'][k]:+5.2f}  {p['target_minus_equal_target'][k]:+6.2f}  "
-                     f"{p['warm_start_minus_equal_at_0'][k]:+6.2f}  {bw}/{be}")
+        warm = "  (no search yet)"
+        if s in searched:
+            i = searched[s]
+            bw, be = (("-" if b is None else str(b)) for b in (p["warm_budget_w"][i], p["warm_budget_equal"][i]))
+            warm = f"  {p['warm_start_minus_equal_at_0'][i]:+6.2f}  {bw}/{be}"
+        lines.append(f"{s:>4}  {p['wdpd_minus_equal'][k]:+5.2f}  {p['target_minus_equal_target'][k]:+6.2f}{warm}")
     lines += [f"mean  {p['wdpd_minus_equal_mean']:+5.2f}  {p['target_minus_equal_target_mean']:+6.2f}  "
               f"{p['warm_start_minus_equal_at_0_mean']:+6.2f}",
-              f"W better: WDPD {p['wdpd_wins']}/{n}, warm@0 {p['warm_start_wins_at_0']}/{n}", "",
+              f"W better: WDPD {p['wdpd_wins']}/{n}, warm@0 {p['warm_start_wins_at_0']}/{len(searched)}", "",
               "target: the distillation target run as", "it is (teachers' weighted mean, no DDPG)",
               "warm@0: the warm start's mixture itself", "budget: search episodes to reach the",
               "cold search's return (- = not reached)"]
@@ -423,8 +439,10 @@ def plot(data: dict, path: Path) -> None:
     ax3.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=8, transform=ax3.transAxes)
     ax3.legend(*ax.get_legend_handles_labels(), loc="lower left", fontsize=7, title="left panel: mean final",
                title_fontsize=7)
+    pending = "" if data["complete"] else (f" (searches of seeds {', '.join(map(str, data['search_seeds']))} only: "
+                                           f"the transfer measure has not run the others yet)")
     fig.suptitle(f"Fig. 8 on this task ({data['group']}): the sources' schedules as search start, as WDPD "
-                 f"teachers, against direct DDPG and the best constant", fontsize=10)
+                 f"teachers, against direct DDPG and the best constant{pending}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -58,7 +59,7 @@ def small_budget(tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
-def test_fig8_smoke_writes_json_and_png_and_reuses_its_runs(small_budget: Path, tmp_path: Path):
+def test_fig8_smoke_writes_json_and_png_and_reuses_its_runs(small_budget: Path, tmp_path: Path, capsys):
     from app.learning.ddpg import DDPGConfig
     from app.learning.fig8_schedules import METHODS, Fig8Config, fig8
 
@@ -72,7 +73,7 @@ def test_fig8_smoke_writes_json_and_png_and_reuses_its_runs(small_budget: Path, 
     assert str(REPO) not in path.read_text() and str(tmp_path) not in path.read_text()
     assert set(written["summary"]) == {*METHODS, "cold", "warm_w", "warm_equal", "zero_shot_w", "zero_shot_w_etcl",
                                        "best_constant", "target_wdpd", "target_equal"}
-    assert written["weights_equal_transfer_budget"] is True
+    assert written["weights_equal_transfer_budget"] is True and written["complete"] is True
     assert set(written["ddpg_vs_best_constant"]) == set(METHODS)
     assert written["summary"]["wdpd"]["target_episodes"] == [written["scan"]["episodes"] + 2]
     assert written["summary"]["direct"]["target_episodes"] == [2]
@@ -83,14 +84,36 @@ def test_fig8_smoke_writes_json_and_png_and_reuses_its_runs(small_budget: Path, 
                                                               - written["distillation_targets"]["equal"]["mean_return"])
     assert data["cached_runs"] == 0
     assert fig8(cfg)["cached_runs"] == len(METHODS) + 3  # a rerun only assembles (+ best constant, 2 targets)
+    more = fig8(replace(cfg, seeds=2, partial=True))  # seed 1's searches are not measured: assembled without them
+    assert more["complete"] is False and more["search_seeds_missing"] == [1]
+    assert more["summary"]["cold"]["seeds"] == [0] and more["summary"]["wdpd"]["seeds"] == [0, 1]
+    assert len(more["paired_w_minus_equal"]["wdpd_minus_equal"]) == 2
+    tables = _tables_script()
+    tables.RESULTS = tmp_path / "results"
+    tables.main()
+    printed = capsys.readouterr().out
+    assert "| cold search | " in printed and " | - | " in printed and "lacks [1]" in printed
 
 
-def test_fig8_refuses_a_measure_without_the_seeds(small_budget: Path, tmp_path: Path):
+def _tables_script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fig8_tables", REPO / "scripts" / "fig8_tables.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_fig8_refuses_a_measure_without_the_seeds_unless_partial(small_budget: Path, tmp_path: Path):
     from app.learning.fig8_schedules import search_methods
 
     record = json.loads(small_budget.read_text())["targets"]["A5"]
     with pytest.raises(ValueError, match="lacks seeds 1, 2"):
         search_methods(record, 3, small_budget.parent)
+    methods, seeds = search_methods(record, 3, small_budget.parent, partial=True)
+    assert seeds == [0] and all(len(v) == 1 for v in methods.values())
+    with pytest.raises(ValueError, match="lacks seeds 0"):
+        search_methods({**record, "runs": []}, 1, small_budget.parent, partial=True)
 
 
 def test_cli_fig8_runs_the_new_figure_and_fig8_step8_the_old(monkeypatch, tmp_path: Path):
@@ -114,6 +137,8 @@ def test_cli_fig8_runs_the_new_figure_and_fig8_step8_the_old(monkeypatch, tmp_pa
     assert res.exit_code == 2 and "lacks seeds 1" in res.output
     cfg = seen["new"]
     assert (cfg.group, cfg.seeds, cfg.ddpg.episodes, cfg.budget_file) == ("B", 2, 12, str(tmp_path / "b.json"))
+    assert not cfg.partial and runner.invoke(app, ["experiment", "fig8", "--partial"]).exit_code == 2
+    assert seen["new"].partial
     assert runner.invoke(app, ["experiment", "fig8", "--workers", "3"]).exit_code != 0  # at most 2 processes
     res = runner.invoke(app, ["experiment", "fig8-step8", "--seeds", "1", "--out", str(tmp_path / "old")])
     assert res.exit_code == 0, res.output
