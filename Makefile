@@ -5,6 +5,10 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 # pytest arguments, e.g. `make test PYTEST_ARGS="-k geometry"`
 PYTEST_ARGS ?=
+# pytest-xdist: 3 worker processes on 2 cores (most tests wait on servers and subprocesses), each module
+# whole on one worker so that its module-scoped servers start once, handed out in collection order
+# (tests/conftest.py: the slowest first, the CAD modules last). `make test PYTEST_XDIST=` runs serially.
+PYTEST_XDIST ?= -n 3 --dist loadfile --no-loadscope-reorder
 
 .PHONY: install demo demo-serve test bench clean
 
@@ -30,7 +34,7 @@ demo-serve: install
 
 test: install
 	bash scripts/test-deps.sh
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(PYTEST_XDIST) $(PYTEST_ARGS)
 
 bench: install
 	$(BIN)/python -m benchmarks
