@@ -188,9 +188,11 @@ def report(client: httpx.Client, job: dict, base: str) -> None:
     start = (result.get("schedule") or {}).get("start") or {}
     if start.get("from") == "sources":
         done = result["schedule"]["config"]["episodes"]
-        console.print(f"the search started from the {len(start['sources'])} sources' own schedules ({start['weights']} "
-                      f"weights): {done} search episodes against the cold search's {start['cold_budget']} "
-                      f"({start['episodes_saved']} saved)")
+        how = (f"{start['picked']}'s, the best of the {len(start['sources'])} sources' schedules on the scan's starts"
+               if start["weights"] == "transfer" else
+               f"the mixture of the {len(start['sources'])} sources' own schedules ({start['weights']} weights)")
+        console.print(f"the search started from {how}: {done} search episodes against the cold search's "
+                      f"{start['cold_budget']} ({start['episodes_saved']} saved)")
     cid = result["controller_id"]
     r = client.get(f"/api/v1/controllers/{cid}/artefact")
     r.raise_for_status()

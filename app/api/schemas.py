@@ -184,7 +184,8 @@ class ReconfigurationCreate(BaseModel):
         None, description="How the sources' schedules start the search. similarity: their mixture weighted by "
         "Algorithm 1's W (the paper's reading); transfer: each source's schedule tried on the constant scan's "
         "starts and the best one alone (similarity as predicted zero-shot transfer, 64 more episodes for 4 "
-        "sources). Default: the one step 15 measured better (docs/results.md).")
+        "sources). Default: transfer, which step 15's transfer measure found better by a rule fixed before the "
+        "run (docs/results.md).")
     scan_starts: int = Field(
         16, ge=1, le=256, description="Seeded starts per scale of the constant scan (x1/8 to x2 of the ETCL gains), "
         "which picks the best constant and measures the stable limit that bounds the schedule.")

@@ -48,8 +48,9 @@ DEFAULT_WARM_SCHEDULE_EPISODES = 240
 #: which reading of the sources picks the warm start when a job names none (`source_reading`). The rule,
 #: fixed before the run of step 15's transfer measure (docs/results.md "Step 15"): the reading whose warm
 #: start has the smaller mean warm budget over the 20 target-seeds (one that never reaches the cold
-#: search's return counts as 289, one past the largest budget tried); a tie keeps the paper's.
-DEFAULT_SOURCE_READING = "similarity"
+#: search's return counts as 289, one past the largest budget tried); a tie keeps the paper's. Measured:
+#: transfer 60.2, similarity (Algorithm 1's W) 69.8; equal weights, which the rule did not compare, 33.7.
+DEFAULT_SOURCE_READING = "transfer"
 NEEDS_SIMILARITY = ("wdpd", "most", "least")
 TEST_TRACE_POINTS = 400
 

@@ -112,7 +112,7 @@ def test_the_search_starts_from_the_sources_own_schedules(embedded):
     """Step 15: sources that carry their own searched schedule (as the seed registry's do after `refit
     seed schedules`); a job's search starts from their mixture (equal weights where no Algorithm 1 ran,
     in units of each object's stable limit), `schedule_start: cold` from the best constant, and
-    `source_reading: transfer` from the source whose schedule did best on the scan's starts."""
+    by default (`source_reading: transfer`) from the source whose schedule did best on the scan's starts."""
     with embedded.client(embedded.admin_key) as client:
         objects = {o["name"]: o for o in client.get("/api/v1/objects", params={"limit": 100}).json()["items"]}
         gains = client.get("/api/v1/controllers", params={"kind": "source", "limit": 1}).json()["items"][0]["gains"]
@@ -134,7 +134,7 @@ def test_the_search_starts_from_the_sources_own_schedules(embedded):
         r = client.post("/api/v1/reconfigurations", json={**base, "source_reading": "nearest"})
         assert r.status_code == 422 and r.json()["errors"][0]["field"] == "source_reading"
         results = {}
-        for key, extra in (("auto", {}), ("cold", {"schedule_start": "cold"}), ("transfer", {"source_reading": "transfer"})):
+        for key, extra in (("auto", {"source_reading": "similarity"}), ("cold", {"schedule_start": "cold"}), ("transfer", {})):
             job = client.post("/api/v1/reconfigurations", json={**base, **extra}).raise_for_status().json()
             done = wait_for(client, job["id"], logs=embedded.diagnostics)
             assert done["state"] == "succeeded", done
@@ -154,7 +154,7 @@ def test_the_search_starts_from_the_sources_own_schedules(embedded):
         cold = results["cold"]["schedule"]
         assert cold["start"] == {"from": "best_constant"} and not cold["searched"]
         assert "schedule" not in results["cold"]["evaluation"]["baselines"]
-        picked = results["transfer"]["schedule"]["start"]
+        picked = results["transfer"]["schedule"]["start"]  # the default reading (stages.DEFAULT_SOURCE_READING)
         assert picked["weights"] == "transfer" and len(picked["transfer_returns"]) == 2
         best = picked["sources"][int(np.argmax(picked["transfer_returns"]))]
         assert picked["picked"] == best

@@ -79,7 +79,7 @@ export function settingsRows(p) {
     ["evaluation starts", dflt(p.eval_starts, 100)],
     ["similarity starts", ["wdpd", "most", "least"].includes(p.method || "wdpd") ? dflt(p.similarity_samples, 16) : h("span", { class: "muted" }, "– (no similarity stage)")],
     ["schedule episodes · scan starts", `${dflt(p.schedule_episodes, "240 warm / 960 cold")} · ${dflt(p.scan_starts, 16)}`],
-    ["schedule start · source reading", `${dflt(p.schedule_start, "auto")} · ${dflt(p.source_reading, "measured better")}`],
+    ["schedule start · source reading", `${dflt(p.schedule_start, "auto")} · ${dflt(p.source_reading, "transfer")}`],
     ["direct-training baseline", p.with_direct_baseline ? "yes" : "no"],
   ];
 }

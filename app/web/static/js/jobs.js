@@ -186,7 +186,7 @@ function newJobForm(objects, sources, rates, onCreated) {
   const select = (id, name, options, title) => h("select", { id, name, title }, options.map(([v, label]) => h("option", { value: v }, label)));
   const schedStart = select("job-schedule-start", "schedule_start", [["auto", "auto (sources' schedules if they beat their constant)"], ["sources", "every source's schedule"], ["cold", "cold (the best constant)"]],
     "where the schedule search starts");
-  const reading = select("job-source-reading", "source_reading", [["", "default (measured better)"], ["similarity", "similarity: Algorithm 1's W"], ["transfer", "transfer: each source tried on the scan's starts"]],
+  const reading = select("job-source-reading", "source_reading", [["", "default: transfer (measured better)"], ["similarity", "similarity: Algorithm 1's W"], ["transfer", "transfer: each source tried on the scan's starts"]],
     "how the sources' schedules start the search: the paper's similarity weights, or the source whose schedule did best on the target's scan starts");
   const scanStarts = number("job-scan-starts", "scan_starts", DEFAULTS.scan_starts, 1, 256, "seeded starts per scale of the best-constant scan");
   const simWarn = h("p", { class: "field-error", id: "job-similarity-warning", role: "status" });
