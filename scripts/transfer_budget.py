@@ -50,7 +50,7 @@ from app.learning.evaluation import evaluate_policy  # noqa: E402
 from app.learning.schedule_episodes import ScheduleEpisodes  # noqa: E402
 from app.learning.schedule_search import (  # noqa: E402
     ParameterSpace, ScanConfig, ScanResult, ScheduleSearchConfig, SearchCancelled, constant_scan,
-    search_schedule, search_seed)
+    search_schedule)
 from app.learning import schedule_transfer as tr  # noqa: E402
 from app.presets import load_group, preset  # noqa: E402
 
@@ -206,16 +206,16 @@ def measure(name: str, seeds: list[int], scan_cfg: ScanConfig = ScanConfig(), ca
         space = ParameterSpace(bounds)
         cold_sigma = ScheduleSearchConfig.sigma0
         # each source alone, carried in limit units: zero-shot on the evaluation starts and on the scan's
-        scan_seeds = [search_seed(scan_cfg.first_seed + i) for i in range(scan_cfg.starts)]
-        on_scan = tr.transfer_reading(run, sources, bounds, limit, scan_seeds)
+        on_scan = tr.transfer_reading(run, sources, bounds, limit, scan_cfg.seeds())
         alone = []
         for k, s in enumerate(sources):
-            sched = tr.mixture(sources, tr.parameter_weights(tr.one_source_weights(n, k)), bounds, limit)
+            sched = tr.carried(s, bounds, limit)
             alone.append({"source": s.name, "zero_shot_return": _evaluate(env_fn, sched), "scan_starts_return": on_scan[k],
                           "distance": distance[k]})
         transfer_sched, transfer_sigma, transfer_pick = tr.transfer_start(sources, on_scan, space, limit, cold_sigma)
-        equal_start = tr.mixture(sources, tr.parameter_weights(tr.equal_weights(n)), bounds, limit)
-        equal_sigma = tr.spread(sources, tr.parameter_weights(tr.equal_weights(n)), space, limit, cold_sigma)
+        equal = tr.parameter_weights(tr.equal_weights(n))
+        equal_start = tr.mixture(sources, equal, bounds, limit)
+        equal_sigma = tr.spread(sources, equal, space, limit, cold_sigma)
         done = {r["seed"]: r for r in (existing or {}).get("runs", [])}
         runs = [r for s, r in sorted(done.items()) if s not in seeds]
         for seed in seeds:

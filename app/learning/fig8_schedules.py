@@ -127,7 +127,7 @@ def _similarities(cfg: Fig8Config) -> tuple[Path, list[dict]]:
 def ddpg_jobs(cfg: Fig8Config) -> tuple[list[dict], dict]:
     """The DDPG runs (methods x seeds) and the best constant's evaluation, as jobs for `run_job`; and
     what they were built from (sources, teachers, the scan)."""
-    from app.learning.schedule_distillation import carried
+    from app.learning.schedule_transfer import carried
     from app.learning.schedule_search import ScanResult
 
     name, obj = _target(cfg.group)

@@ -1,7 +1,7 @@
 """WDPD with gain-schedule teachers (issue 22 item 3): the student's actor distilled towards the sources'
 searched schedules, each carried to the target.
 
-    teachers = [carried(s, target_scan.bounds(), target_scan.stable_limit) for s in sources]
+    teachers = [schedule_transfer.carried(s, target_scan.bounds(), target_scan.stable_limit) for s in sources]
     distill = ScheduleDistillation(teachers, W, omega_a=2.0)
     ddpg.train(env_fn, cfg, distillation=distill)
 
@@ -27,14 +27,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from app.control.schedule import PARAMETERS, GainSchedule, ScheduleBounds, schedule_actor
-from app.learning.schedule_transfer import SourceSchedule, mixture
-
-
-def carried(source: SourceSchedule, bounds: ScheduleBounds, target_limit: float) -> GainSchedule:
-    """A source's schedule alone, carried to the target in units of the stable limit (`mixture` with
-    all the weight on it): the teacher the target's student is distilled towards."""
-    return mixture([source], np.ones((1, len(PARAMETERS))), bounds, target_limit)
+from app.control.schedule import GainSchedule, schedule_actor
 
 
 def distillation_target(schedules: Sequence[GainSchedule], weights: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:

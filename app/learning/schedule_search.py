@@ -77,6 +77,10 @@ class ScanConfig:
     first_seed: int = 0
     """Index of the scan's first start in the search's seed range (`search_seed`)."""
 
+    def seeds(self) -> list[int]:
+        """The scan's starts (every scale runs the same ones)."""
+        return [search_seed(self.first_seed + i) for i in range(self.starts)]
+
     def to_dict(self) -> dict:
         return {**asdict(self), "scales": list(self.scales)}
 
@@ -205,7 +209,7 @@ def _row(scale: float, eps: list[dict]) -> dict:
 def constant_scan(run: EpisodeRunner, cfg: ScanConfig = ScanConfig(),
                   on_progress: Callable[[int, int], Any] | None = None) -> ScanResult:
     """The best constant scale and the stable limit (module docstring, 1)."""
-    seeds = [search_seed(cfg.first_seed + i) for i in range(cfg.starts)]
+    seeds = cfg.seeds()
     scales = sorted(cfg.scales)
     rows = [_row(s, eps) for s, eps in zip(scales, run(scales, seeds))]
     done = len(scales) * cfg.starts

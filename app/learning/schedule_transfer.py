@@ -98,6 +98,12 @@ def mixture(sources: Sequence[SourceSchedule], weights: np.ndarray, bounds: Sche
     return GainSchedule.from_vector(np.clip(v, lo, hi), bounds)
 
 
+def carried(source: SourceSchedule, bounds: ScheduleBounds, target_limit: float | None = None,
+            unit: str = "limit") -> GainSchedule:
+    """One source's schedule alone, carried to the target (`mixture` with all the weight on it)."""
+    return mixture([source], np.ones((1, len(PARAMETERS))), bounds, target_limit, unit)
+
+
 def spread(sources: Sequence[SourceSchedule], weights: np.ndarray, space, target_limit: float,
            cold_sigma: float, unit: str = "limit", center: GainSchedule | None = None) -> float:
     """CMA-ES's initial step size from the sources' disagreement: the weighted RMS distance of each
@@ -106,17 +112,10 @@ def spread(sources: Sequence[SourceSchedule], weights: np.ndarray, space, target
     Sources that agree give a narrow start; a lone source gives SIGMA_MIN."""
     bounds = space.bounds
     mix = space.to_unit(center if center is not None else mixture(sources, weights, bounds, target_limit, unit))
-    alone = np.ones((1, len(PARAMETERS)))  # one source with all the weight: that source, carried to the target
     w = np.asarray(weights)
-    sq = [w[k] * (space.to_unit(mixture([s], alone, bounds, target_limit, unit)) - mix) ** 2
-          for k, s in enumerate(sources)]
+    sq = [w[k] * (space.to_unit(carried(s, bounds, target_limit, unit)) - mix) ** 2 for k, s in enumerate(sources)]
     rms = float(np.sqrt(np.mean(np.sum(sq, axis=0))))
     return float(np.clip(rms, SIGMA_MIN, cold_sigma))
-
-
-#: how a job reads which sources transfer (`source_reading`): Algorithm 1's W (the paper's), or each
-#: source's schedule tried on the target (SRSA's idea: similarity as predicted zero-shot transfer)
-READINGS = ("similarity", "transfer")
 
 
 def transfer_reading(run, sources: Sequence[SourceSchedule], bounds: ScheduleBounds, target_limit: float,
@@ -126,7 +125,7 @@ def transfer_reading(run, sources: Sequence[SourceSchedule], bounds: ScheduleBou
     `run(schedules, seeds)` is an episode runner (`app.learning.schedule_episodes`). Step 15 measured it
     against Algorithm 1's total Sim as a predictor of each source's held-out zero-shot return
     (docs/results/transfer_budget.json)."""
-    alone = [mixture([s], np.ones((1, len(PARAMETERS))), bounds, target_limit) for s in sources]
+    alone = [carried(s, bounds, target_limit) for s in sources]
     return [float(np.mean([e["return"] for e in eps])) for eps in run(alone, list(seeds))]
 
 
@@ -135,7 +134,7 @@ def transfer_start(sources: Sequence[SourceSchedule], scores: Sequence[float], s
     """The transfer reading's start: the source whose schedule did best on the target's starts, carried
     alone (SRSA picks one source), and a step size from all sources' disagreement around it."""
     best = int(np.argmax(scores))
-    start = mixture([sources[best]], np.ones((1, len(PARAMETERS))), space.bounds, target_limit)
+    start = carried(sources[best], space.bounds, target_limit)
     sigma = spread(sources, parameter_weights(equal_weights(len(sources))), space, target_limit, cold_sigma,
                    center=start)
     return start, sigma, best

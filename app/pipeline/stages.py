@@ -316,21 +316,20 @@ def schedule_sources(ctx: PipelineContext, job: JobView) -> list:
     return out
 
 
-def warm_start(job: JobView, sources: list, scan, cold_sigma: float, run=None, scan_cfg=None) -> tuple[Any, float, dict]:
+def warm_start(job: JobView, sources: list, scan, cold_sigma: float, run, scan_cfg) -> tuple[Any, float, dict]:
     """The search's start and step size from the sources' schedules (`app.learning.schedule_transfer`).
     `source_reading` "similarity": their mixture in units of each object's stable limit with Algorithm
     1's W when the job ran it (else equal weights), and the spread of their disagreement; "transfer":
     each source's schedule tried on the scan's starts (`run`, `scan_cfg`), the best one alone as the
     start and the sources' spread around it."""
     from app.learning import schedule_transfer as tr
-    from app.learning.schedule_search import ParameterSpace, search_seed
+    from app.learning.schedule_search import ParameterSpace
 
     ids = [cid for cid, _ in sources]
     schedules = [s for _, s in sources]
     space = ParameterSpace(scan.bounds())
-    if (job.params.get("source_reading") or DEFAULT_SOURCE_READING) == "transfer" and run is not None:
-        seeds = [search_seed(scan_cfg.first_seed + i) for i in range(scan_cfg.starts)]
-        scores = tr.transfer_reading(run, schedules, scan.bounds(), scan.stable_limit, seeds)
+    if (job.params.get("source_reading") or DEFAULT_SOURCE_READING) == "transfer":
+        scores = tr.transfer_reading(run, schedules, scan.bounds(), scan.stable_limit, scan_cfg.seeds())
         start, sigma0, best = tr.transfer_start(schedules, scores, space, scan.stable_limit, cold_sigma)
         record = {"from": "sources", "weights": "transfer", "source_controller_ids": ids,
                   "sources": [s.name for s in schedules], "transfer_returns": scores, "picked": schedules[best].name,

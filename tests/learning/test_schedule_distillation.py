@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from app.control.schedule import GainSchedule, ScheduleBounds
-from app.learning.schedule_distillation import ScheduleDistillation, ScheduleTeacher, carried, distillation_target
+from app.learning.schedule_distillation import ScheduleDistillation, ScheduleTeacher, distillation_target
+from app.learning.schedule_transfer import carried
 from app.learning.schedule_transfer import SourceSchedule
 
 BOUNDS = ScheduleBounds(scale_min=0.05, scale_max=1.0)

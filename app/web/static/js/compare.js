@@ -25,8 +25,12 @@ const ROWS = [
   ["law", "ETCL law", (j) => param(j, "law") || "theorem"],
   ["eval_starts", "evaluation starts", (j) => fmt(param(j, "eval_starts") ?? 100)],
   ["similarity_samples", "similarity starts", (j) => (usesSimilarity(j) ? fmt(param(j, "similarity_samples") ?? 16) : "–")],
-  ["schedule_episodes", "schedule episodes", (j) => fmt(param(j, "schedule_episodes") ?? (j.result && j.result.schedule && j.result.schedule.config ? j.result.schedule.config.episodes : "auto"))],
-  ["schedule_start", "schedule start", (j) => ((j.result || {}).schedule || {}).start ? `${param(j, "schedule_start") || "auto"}: ${j.result.schedule.start.from}${j.result.schedule.start.weights ? ` (${j.result.schedule.start.weights})` : ""}` : param(j, "schedule_start") || "auto"],
+  ["schedule_episodes", "schedule episodes", (j) => fmt(param(j, "schedule_episodes") ?? j.result?.schedule?.config?.episodes ?? "auto")],
+  ["schedule_start", "schedule start", (j) => {  // what was asked, and where the search began
+    const asked = param(j, "schedule_start") || "auto";
+    const began = j.result?.schedule?.start;
+    return began ? `${asked}: ${began.from}${began.weights ? ` (${began.weights})` : ""}` : asked;
+  }],
   ["scan_starts", "scan starts", (j) => fmt(param(j, "scan_starts") ?? 16)],
   ["direct", "direct baseline", (j) => (param(j, "with_direct_baseline") ? "yes" : "no")],
   ["state", "state", (j) => badge(j.state)],

@@ -22,8 +22,7 @@ function units(stage, p, r = {}) {
     case "similarity": return sources * (p.similarity_samples ?? 16);
     case "transfer": case "baseline": case "train": return p.episodes ?? 200;
     case "schedule": {  // the budget the search ran (or the service's default: 240 from sources, 960 cold) + the scan's 9 scales
-      const ran = r.schedule && r.schedule.config ? r.schedule.config.episodes : null;
-      return (p.schedule_episodes ?? ran ?? (p.schedule_start === "cold" ? 960 : 240)) + 9 * (p.scan_starts ?? 16);
+      return (p.schedule_episodes ?? r.schedule?.config?.episodes ?? (p.schedule_start === "cold" ? 960 : 240)) + 9 * (p.scan_starts ?? 16);
     }
     case "evaluate": return p.eval_starts ?? 100;
     default: return 1;
