@@ -11,6 +11,12 @@ order of the modules.
 
 from __future__ import annotations
 
+import json
+import os
+import resource
+import time
+from pathlib import Path
+
 import pytest
 
 #: Modules by their wall time, longest first (pytest's JUnit times in the first `-n 4` run, at load 15;
@@ -58,3 +64,26 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
         return rank.get(path, len(SLOW_MODULES))
 
     items[:] = sorted(items, key=module_rank)  # stable: every module's own order stays
+
+
+#: `REFIT_TEST_CPU_LOG=FOLDER`: every test's wall and CPU seconds (this process and every process it
+#: waited for: servers, CLI subprocesses) as JSON lines, one file per xdist worker; benchmarks/suite_cpu.py
+#: sums them by module. A module-scoped server's CPU lands on the test whose teardown stops it.
+CPU_LOG = os.environ.get("REFIT_TEST_CPU_LOG")
+
+
+def _cpu_s() -> float:
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+if CPU_LOG:
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+        wall, cpu = time.perf_counter(), _cpu_s()
+        yield
+        row = {"test": item.nodeid, "wall_s": round(time.perf_counter() - wall, 3), "cpu_s": round(_cpu_s() - cpu, 3)}
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        with open(Path(CPU_LOG) / f"{worker}.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
