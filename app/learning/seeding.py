@@ -1,9 +1,18 @@
-"""Seeding in one place: every random stream of a training run derives from its seed here."""
+"""Seeding in one place: every random stream of a training run derives from its seed here.
+
+torch is imported only by the functions that return its objects: the seed functions are used by
+constant-gain and schedule episodes in processes that never build a network (app.learning's lazy
+names, same reason).
+"""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -28,6 +37,8 @@ def search_seed(start: int) -> int:
 
 def make_generators(seed: int) -> tuple[np.random.Generator, torch.Generator]:
     """The exploration noise generator and the torch generator (network init, minibatch sampling)."""
+    import torch
+
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xD06]))
     tgen = torch.Generator().manual_seed(int(seed))
     return rng, tgen
@@ -35,6 +46,8 @@ def make_generators(seed: int) -> tuple[np.random.Generator, torch.Generator]:
 
 def pick_device(device: str) -> torch.device:
     """`cpu` (default), `cuda` (fails clearly when absent) or `auto` (CUDA when present)."""
+    import torch
+
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():
