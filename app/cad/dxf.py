@@ -54,7 +54,7 @@ def _read(data: bytes, filename: str):
         doc, auditor = recover.read(io.BytesIO(data))
     except (ezdxf.DXFError, UnicodeDecodeError, ValueError) as exc:
         raise CadError("file", f"{filename} is not a readable DXF drawing ({exc})") from None
-    except (IndexError, KeyError, TypeError, AttributeError) as exc:  # ezdxf's parser on truncated structures (fuzzed)
+    except (IndexError, KeyError, TypeError, AttributeError, AssertionError) as exc:  # ezdxf's parser on truncated or mangled structures (fuzzed)
         raise CadError("file", f"{filename} is not a readable DXF drawing ({type(exc).__name__} in its structure)") from None
     if auditor.has_errors:
         raise CadError("file", f"{filename}: the DXF has {len(auditor.errors)} unrecoverable errors (the first: {auditor.errors[0].message})")
@@ -195,8 +195,8 @@ def _outlines(doc, filename: str, scale: float, units_note: str = "") -> list[tu
                 circle = {"kind": "circle", "radius_mm": round(r, 6), "offset_mm": [round(c.x * scale, 6), round(c.y * scale, 6)]}
                 step = math.acos(max(-1.0, 1 - _tolerance(size) / r))  # half the angle one chord spans
                 quad_segs = min(256, max(8, math.ceil(math.pi / (4 * step))))
+                budget.add(4 * quad_segs + 1, where)  # before the polygon is built: a refused drawing builds no more
                 disc = shapely.Point(c.x * scale, c.y * scale).buffer(r, quad_segs=quad_segs)
-                budget.add(4 * quad_segs + 1, where)
                 out.append((disc, circle))
                 continue
             p = path.make_path(e).transform(_scale_matrix(scale))

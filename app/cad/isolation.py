@@ -44,8 +44,12 @@ log = logging.getLogger(__name__)
 START_TIMEOUT_S = 60.0
 #: A worker is replaced after this many jobs (bounds what a slow leak in a native library can hold).
 MAX_JOBS_PER_WORKER = 200
-#: Workers run at this niceness above the API's.
-WORKER_NICENESS = 10
+#: Workers run at this niceness above the API's: the API keeps 3x a worker's CPU share (CFS weights
+#: 1024 : 335) while a worker spins, and a worker still gets a fifth of a core beside three busy nice-0
+#: processes (an embedded job's search pool). At 10 (weight 110) it got 7 %: a 2,000-circle DXF that
+#: takes 0.47 s of CPU was refused by the 4 s wall-clock limit beside three busy loops, 3 of 3 times
+#: (at 5: read and refused by its point cap, 3 of 3; docs/benchmarks.md, "CAD workers under load").
+WORKER_NICENESS = 5
 #: One BLAS/OpenMP thread and two malloc arenas: an address-space limit then measures the job, not
 #: the per-thread reservations (64 MiB each) that glibc and OpenBLAS make.
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MALLOC_ARENA_MAX": "2"}
