@@ -63,6 +63,10 @@ class Settings(BaseSettings):
     cad_workers: int = Field(
         2, ge=1, le=32, description="CAD import worker processes (STEP, DXF, meshes are parsed in them, never in the API)."
     )
+    cad_prestart: bool = Field(
+        True, description="Start the CAD import workers with the API, so that the first upload does not wait for "
+        "their libraries (about 2.5 s of CPU each); false: they start on the first upload.",
+    )
     cad_time_limit_s: float = Field(
         4.0, gt=0, le=600, description="Wall-clock limit of one CAD import; the worker is killed after it (422)."
     )

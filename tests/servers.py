@@ -178,11 +178,14 @@ def pid_alive(pid: int) -> bool:
 
 
 def start_api(database_url: str, workdir: Path, *, worker: bool = False, refit: list[str] | None = None,
-              cwd: Path | None = None, **env_extra: str) -> ApiServer:
+              cwd: Path | None = None, cad_prestart: bool = False, **env_extra: str) -> ApiServer:
     """Start `refit serve` against `database_url` with a fresh store under `workdir`; wait for /health.
 
     `worker=True` lets `refit serve` start its embedded worker (only when REFIT_BROKER_URL is empty).
     `refit` is the command that runs the CLI (default: this interpreter on the checkout), `cwd` its folder.
+    `cad_prestart` (REFIT_CAD_PRESTART): the servers of tests that upload CAD files start their CAD
+    workers with the API, as the default does; the others start them on a first upload that never
+    comes (2 workers x 2.5 s of CPU saved per server; tests/cad/test_isolation.py checks both).
     """
     port = free_port()
     store = workdir / "store"
@@ -193,6 +196,7 @@ def start_api(database_url: str, workdir: Path, *, worker: bool = False, refit: 
         "REFIT_STORE_DIR": str(store),
         "REFIT_DATA_DIR": str(workdir / "data"),
         "REFIT_BOOTSTRAP_API_KEY": BOOTSTRAP_KEY,
+        "REFIT_CAD_PRESTART": "1" if cad_prestart else "0",
         **env_extra,
     }
     cmd = [*(refit or [sys.executable, "-c", "from app.cli import main; main()"]), "serve", "--port", str(port),
@@ -237,6 +241,6 @@ def database_for(request: pytest.FixtureRequest, workdir: Path, name: str) -> st
 def api_server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiServer]:
     """The API under uvicorn on SQLite and on PostgreSQL (each test using it runs on both)."""
     workdir = tmp_path_factory.mktemp(f"api-{request.param}")
-    server = start_api(database_for(request, workdir, "refit_api"), workdir, **TEST_LIMITS)
+    server = start_api(database_for(request, workdir, "refit_api"), workdir, cad_prestart=True, **TEST_LIMITS)
     yield server
     server.stop()

@@ -48,7 +48,8 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
         app.state.store = LocalArtefactStore(settings.store_dir)
         from app.cad.isolation import CadLimits, cad_pool
 
-        cad_pool(CadLimits.from_settings(settings)).start()  # warm CAD workers before the first upload
+        if settings.cad_prestart:
+            cad_pool(CadLimits.from_settings(settings)).start()  # warm CAD workers before the first upload
         yield
         db.dispose()
 

@@ -64,27 +64,35 @@ def evaluate_policy(env_fn: Callable[[], gym.Env], policy: Policy | None, starts
 
 
 def _evaluate_task(task: dict) -> dict:
-    """One evaluation of `evaluate_concurrently`, in whatever process runs it."""
+    """One evaluation of `evaluate_concurrently`, in whatever process runs it (a policy on one torch
+    thread in either, so that its numbers do not depend on where it ran)."""
+    from app.learning.envs import peg_in_hole
+
+    env_fn = peg_in_hole(task["object"], Gains.from_dict(task["gains"]))
+    policy = task.get("policy")
+    if policy is None:
+        return evaluate_policy(env_fn, None, int(task["starts"]))
+    if "schedule" in policy:
+        from app.control.schedule import GainSchedule
+
+        return evaluate_policy(env_fn, GainSchedule.from_dict(policy["schedule"]).action, int(task["starts"]))
+    import torch
+
+    from app.learning.agent import load_agent
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return evaluate_policy(env_fn, load_agent(policy["agent_dir"]).act, int(task["starts"]))
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _evaluate_in_pool(task: dict) -> dict:
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from app.learning.envs import peg_in_hole
-
-    policy = task.get("policy")
-    if policy is None:
-        act = None
-    elif "schedule" in policy:
-        from app.control.schedule import GainSchedule
-
-        act = GainSchedule.from_dict(policy["schedule"]).action
-    else:
-        import torch
-
-        from app.learning.agent import load_agent
-
-        torch.set_num_threads(1)
-        act = load_agent(policy["agent_dir"]).act
-    return evaluate_policy(peg_in_hole(task["object"], Gains.from_dict(task["gains"])), act, int(task["starts"]))
+    return _evaluate_task(task)
 
 
 def evaluate_concurrently(tasks: dict[str, dict], processes: int = 1,
@@ -93,9 +101,14 @@ def evaluate_concurrently(tasks: dict[str, dict], processes: int = 1,
     processes (each evaluation is independent and resets from its own seeds, so the numbers are the
     same however they are spread). A task: {"object", "gains" (a dict), "starts", "policy"}, with
     policy None (the constant gains), {"schedule": GainSchedule dict} or {"agent_dir": path}.
-    `on_done(done, total)` is called in this process as evaluations finish."""
+    `on_done(done, total)` is called in this process as evaluations finish. Fewer than
+    `POOL_MIN_EPISODES` episodes in all run in this process: a spawned process's imports and env
+    build (about 1.5 s of CPU each) would cost more than the episodes."""
+    from app.learning.schedule_episodes import POOL_MIN_EPISODES
+
     names = list(tasks)
-    if processes <= 1 or len(names) <= 1:
+    episodes = sum(int(t["starts"]) for t in tasks.values())
+    if processes <= 1 or len(names) <= 1 or episodes < POOL_MIN_EPISODES:
         out = {}
         for k, name in enumerate(names):
             out[name] = _evaluate_task(tasks[name])
@@ -107,7 +120,7 @@ def evaluate_concurrently(tasks: dict[str, dict], processes: int = 1,
 
     pool = ProcessPoolExecutor(min(processes, len(names)), mp_context=multiprocessing.get_context("spawn"))
     try:
-        futures = {pool.submit(_evaluate_task, tasks[name]): name for name in names}
+        futures = {pool.submit(_evaluate_in_pool, tasks[name]): name for name in names}
         out, pending = {}, set(futures)
         while pending:
             done, pending = wait(pending, timeout=5.0, return_when=FIRST_COMPLETED)

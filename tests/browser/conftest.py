@@ -17,6 +17,8 @@ import pytest
 
 from servers import ApiServer, start_api
 
+#: The modules whose pages upload CAD files (their server starts its CAD workers with it).
+CAD_MODULES = {"test_cad_form", "test_object_page"}
 CHROMIUM = os.environ.get("REFIT_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
@@ -43,9 +45,11 @@ def browser():
 
 
 @pytest.fixture(scope="module")
-def web_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiServer]:
-    """`refit serve` on SQLite with a fresh store, one per test module."""
+def web_server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ApiServer]:
+    """`refit serve` on SQLite with a fresh store, one per test module (CAD workers started with it
+    for the modules that upload CAD files)."""
     workdir = tmp_path_factory.mktemp("web")
-    server = start_api(f"sqlite:///{workdir / 'refit.sqlite3'}", workdir)
+    uploads_cad = request.module.__name__.rsplit(".", 1)[-1] in CAD_MODULES
+    server = start_api(f"sqlite:///{workdir / 'refit.sqlite3'}", workdir, cad_prestart=uploads_cad)
     yield server
     server.stop()

@@ -43,3 +43,22 @@ def test_option_errors_are_refused_before_a_worker_starts(data, filename, option
         assert set(cad_workers_of(os.getpid())) - before == set()  # this pool started none
     finally:
         pool.close()
+
+
+@pytest.mark.parametrize("prestart", [True, False])
+def test_the_api_starts_its_cad_workers_with_it_unless_told_to_wait_for_an_upload(tmp_path, prestart):
+    """REFIT_CAD_PRESTART (default true): the workers load their libraries beside the API's start; false:
+    they start on the first upload, which then waits for one and is read as usual."""
+    import httpx
+
+    from servers import start_api
+
+    server = start_api(f"sqlite:///{tmp_path / 'refit.sqlite3'}", tmp_path, cad_prestart=prestart)
+    try:
+        assert len(cad_workers_of(server.process.pid)) == (CadLimits().workers if prestart else 0)
+        with httpx.Client(base_url=server.base_url, headers={"X-API-Key": server.admin_key}, timeout=120) as c:
+            r = c.post("/api/v1/objects/preview", files={"file": ("pin.stl", export(cylinder(), "stl"), "application/octet-stream")})
+        assert r.status_code == 200, r.text[:500]
+        assert len(cad_workers_of(server.process.pid)) == CadLimits().workers
+    finally:
+        server.stop()

@@ -56,3 +56,27 @@ def test_source_and_seed_spread_separates_sources_from_seeds():
     assert spread["ratio_centred"] is None  # no seed noise left to compare with
     # one seed: no seed spread to compare against
     assert source_and_seed_spread(sims[:1])["ratio"] is None
+
+
+def test_concurrent_evaluation_gives_the_same_numbers_in_a_pool_and_in_this_process():
+    """16 episodes in all: the pool's size (2 spawned processes); 4: this process alone. Each start
+    resets from its own seed, so where an evaluation ran changes none of its numbers."""
+    from app.control.schedule import GainSchedule
+    from app.learning.evaluation import evaluate_concurrently
+    from app.learning.schedule_episodes import POOL_MIN_EPISODES
+    from app.presets import preset
+    from app.sim.env import default_gains
+
+    obj = preset("A", 3).assembly
+    gains = default_gains(obj).as_dict()
+
+    def tasks(starts: int) -> dict:
+        return {"constant": {"object": obj.to_dict(), "gains": gains, "starts": starts, "policy": None},
+                "schedule": {"object": obj.to_dict(), "gains": gains, "starts": starts,
+                             "policy": {"schedule": GainSchedule.constant(0.7).to_dict()}}}
+
+    assert 2 * 8 >= POOL_MIN_EPISODES > 2 * 2
+    pooled, alone = evaluate_concurrently(tasks(8), processes=2), evaluate_concurrently(tasks(8), processes=1)
+    assert pooled == alone
+    small = evaluate_concurrently(tasks(2), processes=2)  # in this process: the same starts' numbers
+    assert all(small[k]["per_start"] == {m: v[:2] for m, v in alone[k]["per_start"].items()} for k in small)

@@ -38,7 +38,7 @@ class HostileServer:
 @pytest.fixture(scope="module")
 def hostile_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[HostileServer]:
     workdir = tmp_path_factory.mktemp("hostile")
-    server = start_api(f"sqlite:///{workdir / 'refit.sqlite3'}", workdir)
+    server = start_api(f"sqlite:///{workdir / 'refit.sqlite3'}", workdir, cad_prestart=True)
     yield HostileServer(server.base_url, server.admin_key, server)
     alive = server.process.poll() is None
     server.stop()
