@@ -58,7 +58,9 @@ def _gains_arg(value: Optional[str], assembly):
     if value == "tuned":
         from app.learning.envs import tuned_gains
 
-        return tuned_gains(assembly)
+        return tuned_gains(assembly, on_recorded=lambda g: note(
+            f"--gains tuned: group {g}'s cuboid, tuned in this environment when shipped (app/presets/insertion_gains.json, "
+            "`refit sim tune-references`); the tuner would find the same gains"))
     try:
         return Gains.from_dict(read_json_arg(value, "--gains"))
     except ValueError as exc:

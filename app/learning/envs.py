@@ -24,11 +24,19 @@ def peg_in_hole(assembly_object: Any, gains: Gains | dict | None = None, config:
     return make
 
 
-def tuned_gains(assembly) -> Gains:
+def tuned_gains(assembly, on_recorded: Callable[[str], None] | None = None) -> Gains:
     """Source gains tuned for the object itself on the whole insertion (step 8's tuner: the largest
-    gains that keep the entire insertion stable, the paper's definition of K)."""
+    gains that keep the entire insertion stable, the paper's definition of K). A group's shipped
+    cuboid in today's environment gets its recorded tuning (`app.presets.recorded_insertion_tuning`:
+    the same gains the tuner finds), and `on_recorded(group)` is told so."""
+    from app.presets import recorded_insertion_tuning
     from app.sim.tuner import tune_insertion
 
+    recorded = recorded_insertion_tuning(assembly)
+    if recorded is not None:
+        if on_recorded is not None:
+            on_recorded(recorded[0])
+        return recorded[1]
     return tune_insertion(assembly).gains
 
 

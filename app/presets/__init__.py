@@ -100,6 +100,26 @@ def insertion_gains() -> dict[str, Any]:
     return json.loads(resources.files("app.presets").joinpath(INSERTION_GAINS_FILE).read_text())
 
 
+def recorded_insertion_tuning(assembly: Assembly) -> tuple[str, Gains] | None:
+    """(group, gains) of the shipped whole-insertion tuning when `assembly` is a group's tuned cuboid
+    (its geometry and material; the name may differ) and today's default environment and tuner
+    settings are the ones it was recorded with; else None. `tune_insertion` runs seeded starts, so
+    it would find these gains again (tests/sim/test_tuner.py reruns it on A3): `refit train --gains
+    tuned` on a shipped cuboid reads them instead of spending a tuning (about 20 s of CPU) on them."""
+    from app.sim.env import EnvConfig
+    from app.sim.tuner import InsertionTunerConfig
+
+    shipped = insertion_gains()
+    if shipped["environment"] != EnvConfig().to_dict() or shipped["tuner"] != InsertionTunerConfig().to_dict():
+        return None
+    mine = {k: v for k, v in assembly.to_dict().items() if k != "name"}
+    for group in GROUPS:
+        cuboid = preset(group, tuned_label(group)).assembly.to_dict()
+        if mine == {k: v for k, v in cuboid.items() if k != "name"}:
+            return group, Gains.from_dict(shipped["groups"][group]["gains"])
+    return None
+
+
 def base_reference(group: str, base: str = "insertion") -> Reference:
     """The group's cuboid with the base gains of the simulated task (`BASE_GAINS`)."""
     if base not in BASE_GAINS:

@@ -55,8 +55,15 @@ def test_bad_input_is_a_readable_error(tmp_path):
     assert proc.returncode != 0 and "does not exist" in " ".join(proc.stderr.split())  # rich wraps lines
 
 
-def test_tune_json_reports_static_and_whole_insertion_gains(obj):
+def test_tune_json_reports_static_and_whole_insertion_gains(tmp_path):
+    """On group A's cuboid, whose shipped tuning `refit train --gains tuned` reads instead of tuning
+    (app.presets.recorded_insertion_tuning): the tuner finds those gains again in today's environment."""
+    from app.presets import insertion_gains
+
+    obj = tmp_path / "cuboid.json"
+    obj.write_text(json.dumps(preset("A", 3).assembly.to_dict()))
     out = json.loads(run("sim", "tune", obj, "--json", timeout=600).stdout)
+    assert out["insertion"]["gains"] == pytest.approx(insertion_gains()["groups"]["A"]["gains"], rel=1e-12)
     for mode in ("static", "insertion"):
         assert set(out[mode]["gains"]) == {"x", "y", "z", "alpha", "beta", "gamma"}
         assert all(v > 0 for v in out[mode]["gains"].values())

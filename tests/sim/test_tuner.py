@@ -2,7 +2,7 @@
 
 import pytest
 
-from app.control.etcl import Reference, reconfigure
+from app.control.etcl import Gains, Reference, reconfigure
 from app.control.fpm import plant_gains
 from app.presets import preset
 from app.sim.tuner import COMPONENTS, tune, tune_critical_gains
@@ -44,3 +44,16 @@ def test_theorem_predicts_the_triangle_from_the_cuboid(cuboid):
         assert getattr(theorem, c) / getattr(tuned, c) == pytest.approx(1.0, abs=0.15), c
     # the literal eq. 14 scales the tilt gains by 1/(R L s): off by (30/20)^2 here
     assert paper.alpha / tuned.alpha < 0.6
+
+
+def test_the_shipped_tuning_is_served_for_the_cuboids_only():
+    """A group's cuboid (renamed or not) gets its recorded whole-insertion gains; any other object none."""
+    from app.control.geometry import parse_assembly_object
+    from app.presets import insertion_gains, recorded_insertion_tuning
+
+    a3, b4 = preset("A", 3).assembly, preset("B", 4).assembly
+    assert recorded_insertion_tuning(a3) == ("A", Gains.from_dict(insertion_gains()["groups"]["A"]["gains"]))
+    assert recorded_insertion_tuning(b4)[0] == "B"
+    assert recorded_insertion_tuning(parse_assembly_object({**a3.to_dict(), "name": "my cuboid"}))[0] == "A"
+    assert recorded_insertion_tuning(preset("A", 5).assembly) is None
+    assert recorded_insertion_tuning(parse_assembly_object({**a3.to_dict(), "depth_mm": 31.0})) is None
