@@ -46,8 +46,10 @@ def group_a(cluster: Cluster) -> dict:
     return {"target": target["id"], "sources": sources}
 
 
-def submit(client, group_a, key: str | None = None, **kw) -> dict:
-    body = {"target_object_id": group_a["target"], "source_controller_ids": group_a["sources"], "method": "wdpd",
+def submit(client, group_a, key: str | None = None, sources: int = 4, **kw) -> dict:
+    """A small WDPD job from the first `sources` of group A's sources (the fault tests take 2: they test
+    the cluster, not Algorithm 1, which is half of such a job's CPU with 4)."""
+    body = {"target_object_id": group_a["target"], "source_controller_ids": group_a["sources"][:sources], "method": "wdpd",
             "episodes": 6, "seed": 0, "eval_starts": 3, "similarity_samples": 2, "schedule_episodes": 0, "scan_starts": 1, **kw}
     headers = {"Idempotency-Key": key} if key else {}
     r = client.post("/api/v1/reconfigurations", json=body, headers=headers)
@@ -95,8 +97,8 @@ def test_every_worker_is_listed_alive(cluster):
 
 def test_same_idempotency_key_one_job(cluster, group_a):
     with cluster.client() as client:
-        first = submit(client, group_a, key="idem-cluster-1", episodes=2, seed=7)
-        again = submit(client, group_a, key="idem-cluster-1", episodes=2, seed=7)
+        first = submit(client, group_a, key="idem-cluster-1", episodes=2, seed=7, sources=2)
+        again = submit(client, group_a, key="idem-cluster-1", episodes=2, seed=7, sources=2)
         assert first["id"] == again["id"]
         jobs = client.get("/api/v1/reconfigurations", params={"limit": 100}).json()["items"]
         assert sum(1 for j in jobs if j["params"].get("seed") == 7) == 1
@@ -105,7 +107,7 @@ def test_same_idempotency_key_one_job(cluster, group_a):
 
 def test_worker_killed_mid_transfer_resumes_from_checkpoint(cluster, group_a):
     with cluster.client() as client:
-        job = submit(client, group_a, episodes=30, seed=2)
+        job = submit(client, group_a, episodes=30, seed=2, sources=2)
         # past the first checkpoint (every 10 episodes), well before the end
         running = wait_for(client, job["id"], until=lambda j: ((j["result"] or {}).get("live") or {}).get("episode", 0) >= 13, logs=cluster.logs)
         assert running["stage"] == "transfer"
@@ -126,13 +128,13 @@ def test_worker_killed_mid_transfer_resumes_from_checkpoint(cluster, group_a):
 
 def test_redis_restart_while_a_job_runs(cluster, group_a, redis_server):
     with cluster.client() as client:
-        job = submit(client, group_a, episodes=20, seed=3)
+        job = submit(client, group_a, episodes=20, seed=3, sources=2)
         wait_for(client, job["id"], until=lambda j: j["state"] == "running", logs=cluster.logs)
         redis_server.restart(down_s=3)
         done = wait_for(client, job["id"], timeout=600, logs=cluster.logs)
         assert done["state"] == "succeeded", (done, cluster.logs())
         # and the cluster still takes new work after the restart
-        after = submit(client, group_a, episodes=2, seed=4)
+        after = submit(client, group_a, episodes=2, seed=4, sources=2)
         assert wait_for(client, after["id"], logs=cluster.logs)["state"] == "succeeded"
 
 
@@ -164,7 +166,7 @@ def test_a_failing_job_fails_with_its_message_and_the_worker_goes_on(cluster, gr
         failed = wait_for(client, bad["id"], logs=cluster.logs)
         assert failed["state"] == "failed" and failed["error"], failed
         assert "Traceback" not in failed["error"] and "has no trained agent" in failed["error"], failed["error"]
-        good = submit(client, group_a, episodes=2, seed=5)
+        good = submit(client, group_a, episodes=2, seed=5, sources=2)
         assert wait_for(client, good["id"], logs=cluster.logs)["state"] == "succeeded"
 
 
