@@ -5,8 +5,6 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass
 
-from safetensors.torch import load as load_safetensors
-
 from app.control.etcl import Gains
 from app.control.geometry import Assembly, parse_assembly_object
 from app.registry.agent_layout import Layout, derive, read_header, reconcile
@@ -75,6 +73,8 @@ def stored_layout(src: SourceController, actor: bytes, critic: bytes) -> Layout:
 
 def load_agent_from_store(store: ArtefactStore, src: SourceController):
     """The source's trained agent as an `app.learning.agent.Agent` (weights read and digest-checked)."""
+    from safetensors.torch import load as load_safetensors  # torch: here, not in the API that imports this module
+
     from app.learning.agent import Agent
     from app.learning.networks import Actor, Critic, NetworkSpec
 
