@@ -35,11 +35,13 @@ BUDGETS = [(r"--episodes \d+", "--episodes 2"), (r"--seeds \d+", "--seeds 1"),
            (r'"scan_starts": \d+', '"scan_starts": 1'), (r"--scan-starts \d+", "--scan-starts 1"),
            (r"--starts \d+", "--starts 2")]
 #: Options appended to commands that start so: fewer evaluation starts, the experiment's output in the
-#: test's folder (not docs/results/), a warm-up that fits 2 episodes (Fig. 8's runs need more than 10).
+#: test's folder (not docs/results/), a warm-up that fits 2 episodes (Fig. 8's runs need more than 10), and
+#: of Fig. 8's methods WDPD alone beside the direct baseline that always runs.
 EXTRA = {
     "refit train ": " --warmup 1 --eval-starts 2",
     "refit transfer ": " --warmup 1 --eval-starts 2 --samples 2",
-    "refit experiment ": " --episodes 11 --eval-starts 2 --similarity-samples 2 --workers 1 --out results --runs exp-runs",
+    "refit experiment ": " --episodes 11 --eval-starts 2 --similarity-samples 2 --similarity-episodes 2 --methods wdpd --workers 1"
+                         " --out results --runs exp-runs",
 }
 NOT_RUN = {"make test": "the whole test suite: this test is part of it"}
 

@@ -57,11 +57,19 @@ def submit(client, group_a, key: str | None = None, sources: int = 4, **kw) -> d
     return r.json()
 
 
-def test_submit_wait_download(cluster, group_a):
+@pytest.fixture(scope="module")
+def first_job(cluster, group_a) -> tuple[dict, dict]:
+    """The module's first job (4 sources) as submitted and as finished; the tests below only read it."""
     with cluster.client() as client:
         job = submit(client, group_a)
-        assert job["state"] == "queued"
         done = wait_for(client, job["id"], timeout=600, logs=cluster.logs)
+    return job, done
+
+
+def test_submit_wait_download(cluster, group_a, first_job):
+    job, done = first_job
+    with cluster.client() as client:
+        assert job["state"] == "queued"
         assert done["state"] == "succeeded", (done, cluster.logs())
         result = done["result"]
         for key in ("etcl", "similarity", "training", "evaluation", "test_episode", "controller_id", "artefact"):
@@ -78,11 +86,10 @@ def test_submit_wait_download(cluster, group_a):
         assert digest == result["artefact"]["sha256"] == r.headers["ETag"].strip('"')
 
 
-def test_similarity_parts_ran_on_both_workers(cluster, group_a):
-    """One message per source: with two workers both take parts (the logs name the task per worker)."""
-    with cluster.client() as client:
-        job = submit(client, group_a, seed=1)
-        assert wait_for(client, job["id"], logs=cluster.logs)["state"] == "succeeded"
+def test_similarity_parts_ran_on_both_workers(cluster, first_job):
+    """One message per source: with two workers both took parts of the first job's four (the logs name
+    the task per worker)."""
+    assert first_job[1]["state"] == "succeeded"
     # "Task refit.similarity_part[<id>] received", not the banner's task list (which every worker prints)
     busy = [w for w in cluster.workers if re.search(r"Task refit\.similarity_part\[[0-9a-f-]+\] received", w.log())]
     assert len(busy) == 2, cluster.logs()
