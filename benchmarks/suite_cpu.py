@@ -8,16 +8,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 from collections import defaultdict
 from pathlib import Path
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("folder", type=Path, help="the REFIT_TEST_CPU_LOG folder")
+    ap.add_argument("folder", type=Path, nargs="?", help="the REFIT_TEST_CPU_LOG folder (default: $REFIT_TEST_CPU_LOG)")
     ap.add_argument("--top", type=int, default=25, help="modules and tests to print")
     ap.add_argument("--json", type=Path, help="write the sums here")
-    args = ap.parse_args()
+    args = ap.parse_args(sys.argv[1:] if __name__ == "__main__" else [])
+    folder = args.folder or (Path(os.environ["REFIT_TEST_CPU_LOG"]) if os.environ.get("REFIT_TEST_CPU_LOG") else None)
+    if folder is None or not folder.is_dir():
+        print("no per-test log to sum: run `REFIT_TEST_CPU_LOG=DIR make test`, then this with DIR")
+        return
+    args.folder = folder
     rows = [json.loads(line) for f in sorted(args.folder.glob("*.jsonl")) for line in f.read_text().splitlines() if line]
     modules: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0, 0])
     for r in rows:
