@@ -38,7 +38,7 @@ SLOW_MODULES = [
     "tests/deploy/test_wheel.py",
 ]
 
-#: Modules that upload or import CAD files, run last. The API's CAD workers run at nice 10 and must load
+#: Modules that upload or import CAD files, run last. The API's CAD workers run at nice 5 (10 until this stop) and must load
 #: OpenCASCADE within 60 s (app/cad/isolation.py, START_TIMEOUT_S); beside the MuJoCo-heavy modules above
 #: on 2 cores they got too little CPU for that (every failure of the first `-n 4` run, at load 15, was a
 #: CAD worker that did not start or an upload that timed out waiting for one). Last, they run beside

@@ -8,7 +8,7 @@ never imports cascadio or ezdxf), so `CadPool.run` sends each import to a worker
 - workers are fresh interpreters started with `subprocess` (not forks of the API with its threads,
   sockets and database connections), started when the first job comes and then reused; a worker
   that is killed is replaced at once, so the next job does not wait for a start;
-- a worker lowers its priority (nice 10), limits its address space (RLIMIT_AS), turns core dumps
+- a worker lowers its priority (nice 5), limits its address space (RLIMIT_AS), turns core dumps
   off, and before every job
   moves its CPU-time soft limit (RLIMIT_CPU): SIGXCPU then ends it even inside native code;
 - the parent waits for the answer at most the wall-clock limit, then kills the worker (SIGKILL).
