@@ -48,7 +48,7 @@ MAX_JOBS_PER_WORKER = 200
 #: 1024 : 335) while a worker spins, and a worker still gets a fifth of a core beside three busy nice-0
 #: processes (an embedded job's search pool). At 10 (weight 110) it got 7 %: a 2,000-circle DXF that
 #: takes 0.47 s of CPU was refused by the 4 s wall-clock limit beside three busy loops, 3 of 3 times
-#: (at 5: read and refused by its point cap, 3 of 3; docs/benchmarks.md, "CAD workers under load").
+#: (at 5: read and refused by its point cap, 3 of 3; `python -m benchmarks cad_under_load`).
 WORKER_NICENESS = 5
 #: One BLAS/OpenMP thread and two malloc arenas: an address-space limit then measures the job, not
 #: the per-thread reservations (64 MiB each) that glibc and OpenBLAS make.

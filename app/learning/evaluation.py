@@ -89,6 +89,7 @@ def _evaluate_task(task: dict) -> dict:
 
 
 def _evaluate_in_pool(task: dict) -> dict:
+    """`_evaluate_task` in a pool process: one OpenMP thread each, the pool is the parallelism."""
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")

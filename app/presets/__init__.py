@@ -104,7 +104,7 @@ def recorded_insertion_tuning(assembly: Assembly) -> tuple[str, Gains] | None:
     """(group, gains) of the shipped whole-insertion tuning when `assembly` is a group's tuned cuboid
     (its geometry and material; the name may differ) and today's default environment and tuner
     settings are the ones it was recorded with; else None. `tune_insertion` runs seeded starts, so
-    it would find these gains again (tests/sim/test_tuner.py reruns it on A3): `refit train --gains
+    it would find these gains again (tests/sim/test_sim_cli.py reruns it on A3): `refit train --gains
     tuned` on a shipped cuboid reads them instead of spending a tuning (about 20 s of CPU) on them."""
     from app.sim.env import EnvConfig
     from app.sim.tuner import InsertionTunerConfig
