@@ -20,12 +20,12 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=25, help="modules and tests to print")
     ap.add_argument("--json", type=Path, help="write the sums here")
     args = ap.parse_args(sys.argv[1:] if __name__ == "__main__" else [])
-    folder = args.folder or (Path(os.environ["REFIT_TEST_CPU_LOG"]) if os.environ.get("REFIT_TEST_CPU_LOG") else None)
+    logged = os.environ.get("REFIT_TEST_CPU_LOG")
+    folder = args.folder or (Path(logged) if logged else None)
     if folder is None or not folder.is_dir():
         print("no per-test log to sum: run `REFIT_TEST_CPU_LOG=DIR make test`, then this with DIR")
         return
-    args.folder = folder
-    rows = [json.loads(line) for f in sorted(args.folder.glob("*.jsonl")) for line in f.read_text().splitlines() if line]
+    rows = [json.loads(line) for f in sorted(folder.glob("*.jsonl")) for line in f.read_text().splitlines() if line]
     modules: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0, 0])
     for r in rows:
         m = modules[r["test"].split("::", 1)[0]]

@@ -112,11 +112,13 @@ def recorded_insertion_tuning(assembly: Assembly) -> tuple[str, Gains] | None:
     shipped = insertion_gains()
     if shipped["environment"] != EnvConfig().to_dict() or shipped["tuner"] != InsertionTunerConfig().to_dict():
         return None
-    mine = {k: v for k, v in assembly.to_dict().items() if k != "name"}
+    def unnamed(a: Assembly) -> dict[str, Any]:
+        return {k: v for k, v in a.to_dict().items() if k != "name"}
+
     for group in GROUPS:
-        cuboid = preset(group, tuned_label(group)).assembly.to_dict()
-        if mine == {k: v for k, v in cuboid.items() if k != "name"}:
-            return group, Gains.from_dict(shipped["groups"][group]["gains"])
+        ref = base_reference(group)  # the group's cuboid with exactly these shipped gains
+        if unnamed(assembly) == unnamed(ref.assembly):
+            return group, ref.gains
     return None
 
 

@@ -16,9 +16,10 @@ from pathlib import Path
 import pytest
 
 from servers import ApiServer, start_api
+from suite_order import CAD_MODULES
 
-#: The modules whose pages upload CAD files (their server starts its CAD workers with it).
-CAD_MODULES = {"test_cad_form", "test_object_page"}
+REPO = Path(__file__).resolve().parents[2]
+
 CHROMIUM = os.environ.get("REFIT_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
@@ -49,7 +50,7 @@ def web_server(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
     """`refit serve` on SQLite with a fresh store, one per test module (CAD workers started with it
     for the modules that upload CAD files)."""
     workdir = tmp_path_factory.mktemp("web")
-    uploads_cad = request.module.__name__.rsplit(".", 1)[-1] in CAD_MODULES
+    uploads_cad = Path(request.module.__file__).resolve().relative_to(REPO).as_posix() in CAD_MODULES
     server = start_api(f"sqlite:///{workdir / 'refit.sqlite3'}", workdir, cad_prestart=uploads_cad)
     yield server
     server.stop()
