@@ -37,6 +37,15 @@ class Settings(BaseSettings):
     )
     max_json_body_bytes: int = Field(1 << 20, ge=1024, description="Largest JSON request body in bytes (413 above).")
     max_upload_bytes: int = Field(64 << 20, ge=1024, description="Largest multipart (agent upload) body in bytes.")
+    header_timeout_s: float = Field(
+        10.0, gt=0, le=600, description="A connection that has not sent a whole request head (line and headers) this "
+        "long after it opened or after its last answer is closed (an idle or slow client holds no connection).")
+    body_timeout_s: float = Field(
+        30.0, gt=0, le=600, description="A request whose body sends nothing for this long is answered 408 and closed.")
+    keep_alive_s: int = Field(5, ge=1, le=600, description="An idle keep-alive connection is closed after this long (uvicorn).")
+    key_cache_s: float = Field(
+        1.0, ge=0, le=60, description="A verified API key is remembered this long (never past its expiry; 0: not at all): "
+        "a revocation through another replica, or in the database, takes effect here within it (app/api/key_cache.py).")
     migrate_on_start: bool = Field(True, description="Run `alembic upgrade head` and the bootstrap key at start.")
     cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS (none by default).")
     job_lease_s: float = Field(
@@ -60,6 +69,18 @@ class Settings(BaseSettings):
     scratch_ttl_s: float = Field(
         86400.0, ge=60, description="Scratch folders of finished jobs and stale temporary store files live this long."
     )
+    # An upload or a job stores its files and then commits the row that references them; until the commit
+    # nothing in the database says the files are wanted. The collection therefore spares every file claimed
+    # (written, or re-uploaded) within this grace period. A writer commits within seconds of its claim (its
+    # statements are bounded by db_statement_timeout_s and SQLite's 30 s busy timeout), so an hour leaves two
+    # orders of magnitude for a stalled disk or a paused machine (app/registry/gc.py says why no lock can).
+    store_gc_grace_s: float = Field(
+        3600.0, ge=0, description="The store's garbage collection deletes only unreferenced files older than this "
+        "(seconds since they were written or last uploaded again); 0 is safe only while nothing writes."
+    )
+    store_gc_interval_s: float = Field(
+        3600.0, ge=10, description="How often each worker runs the store's garbage collection (one at a time: a lock)."
+    )
     cad_workers: int = Field(
         2, ge=1, le=32, description="CAD import worker processes (STEP, DXF, meshes are parsed in them, never in the API)."
     )
@@ -82,6 +103,22 @@ class Settings(BaseSettings):
     search_processes: int = Field(
         0, ge=0, le=64, description="Processes a worker runs the gain-schedule search's episodes on (0: the cores, "
         "at most 4); each job starts its own pool.")
+    job_quota_per_key: int = Field(
+        8, ge=1, le=10_000, description="Queued and running jobs one API key may have at once; more get 429 with "
+        "Retry-After. 8: the paper's Fig. 8 comparison (five methods) and a schedule-only job at once, with room.")
+    job_queue_max: int = Field(
+        256, ge=1, le=1_000_000, description="Queued jobs in all (every key together); more get 503 with Retry-After. "
+        "At the caps one job runs for hours, so a longer queue is work no worker reaches within days.")
+    job_retry_after_s: int = Field(
+        60, ge=1, le=3600, description="Retry-After of a job refused by the quota or the queue's bound (seconds).")
+    event_streams_per_key: int = Field(
+        16, ge=1, le=10_000, description="Open job event streams one API key may hold; more get 429 with Retry-After.")
+    event_streams_max: int = Field(
+        256, ge=1, le=100_000, description="Open job event streams in one API process; more get 503 with Retry-After "
+        "(the dashboard then polls the job instead).")
+    event_poll_s: float = Field(
+        0.5, ge=0.05, le=10, description="How often the API's one event poller looks at the watched jobs and keys "
+        "(one query for all open streams, not one per stream).")
     db_connect_timeout_s: int = Field(10, ge=1, description="PostgreSQL connect timeout.")
     db_statement_timeout_s: float = Field(60.0, ge=0, description="PostgreSQL statement_timeout (0: none).")
     db_idle_in_transaction_timeout_s: float = Field(

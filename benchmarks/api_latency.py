@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -42,6 +43,9 @@ class Args:
     """Page size of GET /objects."""
     out: Path = Path("docs/results/api_latency.json")
     """Where the figures go (a PNG of the same name beside it)."""
+    tree: Path | None = None
+    """The checkout `refit serve` runs from (default: this one); another tree measures its code with this
+    same script, e.g. a worktree of the commit before a change."""
 
 
 @dataclass
@@ -49,11 +53,20 @@ class Result:
     latencies_ms: list[float] = field(default_factory=list)
     errors: int = 0
     wall_s: float = 0.0
+    server_cpu_s: float = 0.0
 
     def summary(self) -> dict[str, float]:
         lat = sorted(self.latencies_ms)
         q = statistics.quantiles(lat, n=100) if len(lat) >= 2 else [lat[0]] * 99
-        return {"requests": len(lat), "errors": self.errors, "p50_ms": q[49], "p95_ms": q[94], "throughput_rps": len(lat) / self.wall_s}
+        return {"requests": len(lat), "errors": self.errors, "p50_ms": q[49], "p95_ms": q[94], "throughput_rps": len(lat) / self.wall_s,
+                "server_cpu_ms_per_request": self.server_cpu_s / max(len(lat), 1) * 1e3}
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc), in seconds: the server's own cost, which
+    other load on the machine changes far less than it changes latencies."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def cuboid(i: int) -> dict:
@@ -84,7 +97,7 @@ async def load(base_url: str, method: str, path: str, args: Args, body_of=None) 
 
 
 def bench_backend(name: str, url: str, workdir: Path, args: Args, progress: Progress, task) -> dict[str, dict]:
-    server = start_api(url, workdir)
+    server = start_api(url, workdir, cwd=args.tree)
     try:
         with httpx.Client(base_url=server.base_url, headers={"X-API-Key": BOOTSTRAP_KEY}) as c:
             for i in range(args.preload):
@@ -96,7 +109,10 @@ def bench_backend(name: str, url: str, workdir: Path, args: Args, progress: Prog
             ("POST /objects", "POST", "/api/v1/objects", cuboid),
         ):
             progress.update(task, description=f"{name}: {label}")
-            out[label] = asyncio.run(load(server.base_url, method, path, args, body)).summary()
+            cpu_before = process_cpu_s(server.process.pid)
+            result = asyncio.run(load(server.base_url, method, path, args, body))
+            result.server_cpu_s = process_cpu_s(server.process.pid) - cpu_before  # the client's last answers included
+            out[label] = result.summary()
             progress.advance(task)
         return out
     finally:
@@ -178,12 +194,15 @@ def main(args: Args | None = None) -> dict:
     finally:
         pg.stop()
     print(f"concurrency {args.concurrency}, {args.seconds:.0f} s per endpoint; ratio = p50 / p50 of GET /health")
-    print(f"{'backend':<11}{'endpoint':<24}{'p50 ms':>9}{'p95 ms':>9}{'req/s':>9}{'x health':>10}{'errors':>8}")
+    print("server CPU = the API process's CPU time per request (PostgreSQL's own not counted); x health: of the same run")
+    print(f"{'backend':<11}{'endpoint':<24}{'p50 ms':>9}{'p95 ms':>9}{'req/s':>9}{'x health':>10}{'CPU ms':>8}{'x health':>10}{'errors':>8}")
     for backend, rows in results.items():
-        base = rows["GET /health"]["p50_ms"]
+        base, base_cpu = rows["GET /health"]["p50_ms"], rows["GET /health"]["server_cpu_ms_per_request"]
         for label, r in rows.items():
             r["ratio_to_health_p50"] = r["p50_ms"] / base
-            print(f"{backend:<11}{label:<24}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['throughput_rps']:>9.0f}{r['ratio_to_health_p50']:>10.2f}{r['errors']:>8}")
+            r["cpu_ratio_to_health"] = r["server_cpu_ms_per_request"] / base_cpu
+            print(f"{backend:<11}{label:<24}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['throughput_rps']:>9.0f}{r['ratio_to_health_p50']:>10.2f}"
+                  f"{r['server_cpu_ms_per_request']:>8.2f}{r['cpu_ratio_to_health']:>10.2f}{r['errors']:>8}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "page_serialisation": ser, "results": results}, indent=2))
     plot(results, args.out.with_suffix(".png"))

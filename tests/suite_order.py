@@ -18,6 +18,8 @@ SLOW_MODULES = [
     "tests/artefact/test_runtime_in_simulation.py",
     "tests/learning/test_on_mujoco.py",
     "tests/deploy/test_wheel.py",
+    "tests/security/test_hostile_load.py",
+    "tests/cli/test_serve_shutdown.py",
 ]
 
 #: Modules that upload or import CAD files, run last. The API's CAD workers run at nice 5 (10 until this stop) and must load

@@ -21,6 +21,7 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 
 from app.pipeline import jobs, presence, runner, schedule_fanout
 from app.pipeline.context import PipelineContext
+from app.registry.gc import collect_garbage
 from app.settings import get_settings
 from workers.celery_app import celery_app
 
@@ -155,11 +156,22 @@ class CeleryDispatcher:
 CLEAN_UP_S = 600.0
 
 
+def _collect_store_garbage() -> None:
+    try:
+        collect_garbage(context().db, context().store, get_settings().store_gc_grace_s)
+    except Exception:  # noqa: BLE001 - the next interval tries again
+        log.exception("store garbage collection failed")
+
+
 def _reaper_loop(stop: threading.Event) -> None:
     """Presence every `presence_interval_s`; a reaper round every `reaper_interval_s`; housekeeping
-    every CLEAN_UP_S. One thread, so that the worker's shutdown stops all three at once."""
+    every CLEAN_UP_S; the store's garbage collection every `store_gc_interval_s`. One thread, so that the
+    worker's shutdown stops them at once; the collection alone runs on a thread of its own, because a large
+    store's scan could outlast `worker_stale_s` and the presence beats must go on meanwhile (it is safe to
+    end at any point: each deletion is atomic, and its lock goes with the process)."""
     settings = get_settings()
-    next_reap = next_clean = 0.0
+    next_reap = next_clean = next_gc = 0.0
+    collector: threading.Thread | None = None
     while True:
         now = time.monotonic()
         try:
@@ -174,6 +186,10 @@ def _reaper_loop(stop: threading.Event) -> None:
                 removed = runner.clean_up(context())
                 if any(removed.values()):
                     log.info("clean-up removed %s", removed)
+            if now >= next_gc and (collector is None or not collector.is_alive()):
+                next_gc = now + settings.store_gc_interval_s
+                collector = threading.Thread(target=_collect_store_garbage, name="refit-store-gc", daemon=True)
+                collector.start()
         except Exception:  # noqa: BLE001 - keep reaping; the next round may reach the database
             log.exception("reaper round failed")
         if stop.wait(settings.presence_interval_s):

@@ -15,6 +15,7 @@ from app.api.dispatch import JobDispatcher, NoopDispatcher
 from app.api.errors import PROBLEM_JSON, install_error_handlers
 from app.api.headers import SecurityHeaders
 from app.api.deps import authenticate
+from app.api.key_cache import KeyCache
 from app.api.limits import RequestGate, flat_routes
 from app.api.metrics import Metrics, MetricsMiddleware
 from app.api.routers import controllers, health, jobs, keys, objects, reconfigurations, workers
@@ -62,11 +63,11 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
     app.state.dispatcher = dispatcher or NoopDispatcher()
     app.state.metrics = Metrics(db)
 
-    def authenticate_key(key: str):  # noqa: ANN202 - a Principal, or KeyRefused
+    def lookup_key(key: str):  # noqa: ANN202 - a Principal, or KeyRefused
         with db.session() as s:
             return authenticate(s, key)
 
-    app.state.authenticate = authenticate_key
+    authenticate_key = app.state.authenticate = KeyCache(lookup_key, settings.key_cache_s)
 
     install_error_handlers(app)
     for module in (objects, controllers, reconfigurations, jobs, keys, workers, health):
@@ -75,7 +76,8 @@ def create_app(settings: Settings | None = None, dispatcher: JobDispatcher | Non
 
     # Outermost first: metrics see every answer, including the gate's 401s and 413s.
     app.add_middleware(RequestGate, authenticate=authenticate_key, json_limit=settings.max_json_body_bytes,
-                       upload_limit=settings.max_upload_bytes, routes=flat_routes(app.routes))
+                       upload_limit=settings.max_upload_bytes, routes=flat_routes(app.routes),
+                       body_timeout_s=settings.body_timeout_s)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"], allow_headers=["*"])
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+import datetime as dt
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Annotated
 
+import anyio
 from fastapi import Depends, Header, Path, Query, Request, Security
 from fastapi.security import APIKeyHeader
 from sqlalchemy.orm import Session
@@ -24,20 +26,29 @@ from app.settings import Settings
 api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="An API key (scopes read < write < admin).")
 
 
-def get_settings_dep(request: Request) -> Settings:
+# The dependencies are `async def` where they do no I/O: FastAPI runs a plain `def` dependency in the
+# thread pool, and GET /objects made four such thread hops besides its route's own (Step 19).
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_session(request: Request) -> Iterator[Session]:
-    with request.app.state.db.session() as session:
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    """The request's session. Opening one does no I/O (it connects at its first query, in the route's
+    thread); closing it hands the connection back with a rollback, in the thread pool, shielded from a
+    cancelled request so that the connection always goes back."""
+    session = request.app.state.db.sessions()
+    try:
         yield session
+    finally:
+        with anyio.CancelScope(shield=True):
+            await run_in_threadpool(session.close)
 
 
-def get_store(request: Request) -> ArtefactStore:
+async def get_store(request: Request) -> ArtefactStore:
     return request.app.state.store
 
 
-def get_dispatcher(request: Request) -> JobDispatcher:
+async def get_dispatcher(request: Request) -> JobDispatcher:
     return request.app.state.dispatcher
 
 
@@ -53,12 +64,13 @@ class Principal:
 
     key_id: int
     scope: str
+    expires_at: dt.datetime | None = None
 
 
 def authenticate(session: Session, key: str) -> Principal:
     """The active key with this value as a `Principal`; `KeyRefused` (unknown, revoked, expired) otherwise."""
     row = find_key(session, key)
-    return Principal(key_id=row.id, scope=row.scope)
+    return Principal(key_id=row.id, scope=row.scope, expires_at=row.expires_at)
 
 
 def require(scope: str) -> Callable[..., Principal]:
@@ -91,7 +103,7 @@ WriteKey = Annotated[Principal, Depends(require("write"))]
 AdminKey = Annotated[Principal, Depends(require("admin"))]
 
 
-def get_idempotency(
+async def get_idempotency(
     request: Request,
     principal: WriteKey,
     idempotency_key: Annotated[
@@ -116,7 +128,7 @@ class PageParams:
     cursor: str | None
 
 
-def page_params(
+async def page_params(
     limit: Annotated[int, Query(ge=1, le=MAX_LIMIT, description=f"Items per page (1-{MAX_LIMIT}).")] = DEFAULT_LIMIT,
     cursor: Annotated[str | None, Query(pattern=CURSOR_PATTERN, max_length=10,
                                         description="`next_cursor` of the previous page.")] = None,

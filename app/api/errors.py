@@ -16,6 +16,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
+from sqlalchemy.exc import IntegrityError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.control.geometry import FieldError, GeometryError, field_errors_from_pydantic
@@ -65,6 +66,13 @@ class BodyTooLarge(StarletteHTTPException):
 
     def __init__(self, limit: int):
         super().__init__(413, f"request body larger than {limit} bytes")
+
+
+class BodyTimeout(StarletteHTTPException):
+    """Raised while the body streams in, when its next part does not come within the timeout."""
+
+    def __init__(self, timeout_s: float):
+        super().__init__(408, f"no part of the request body came within {timeout_s:g} s")
 
 
 def problem(status: int, detail: str, errors: list[FieldError] | None = None) -> dict[str, Any]:
@@ -121,6 +129,21 @@ def request_field_errors(errors: list[dict[str, Any]]) -> list[FieldError]:
     return out
 
 
+#: What a foreign key or unique constraint that refused a write is called: PostgreSQL's SQLSTATE
+#: (foreign_key_violation, unique_violation) and SQLite's extended result codes.
+CONFLICT_SQLSTATES = frozenset({"23503", "23505"})
+CONFLICT_SQLITE_CODES = frozenset({"SQLITE_CONSTRAINT_FOREIGNKEY", "SQLITE_CONSTRAINT_UNIQUE", "SQLITE_CONSTRAINT_PRIMARYKEY"})
+
+
+def is_conflict(exc: IntegrityError) -> bool:
+    """Whether the database refused a write because of another request: a row this one refers to was
+    deleted, or the same unique value was written first, between this request's checks and its commit
+    (its transaction is rolled back, so it changed nothing, and it may be retried: a 409)."""
+    orig = exc.orig
+    return (getattr(orig, "sqlstate", None) in CONFLICT_SQLSTATES
+            or getattr(orig, "sqlite_errorname", None) in CONFLICT_SQLITE_CODES)
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
@@ -134,6 +157,14 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
         errors = request_field_errors(list(exc.errors()))
         return error_response(422, "; ".join(str(e) for e in errors) or "invalid request", errors)
+
+    @app.exception_handler(IntegrityError)
+    async def _integrity_error(request: Request, exc: IntegrityError) -> JSONResponse:
+        if not is_conflict(exc):  # NOT NULL, CHECK, a trigger: a fault of the server, not of the request
+            return await _unexpected(request, exc)
+        log.info("conflict on %s %s: %s", request.method, request.url.path, exc.orig)
+        return error_response(409, "conflict: a concurrent request deleted a row this request refers to, or wrote "
+                                   "the same unique value first; nothing was changed")
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -14,17 +14,23 @@
 3. JSON depth: every body that is not multipart/form-data (JSON with any Content-Type or none, as
    the routes that parse by hand accept it) nested deeper than `MAX_JSON_DEPTH` is a 422 on every
    route (deep nesting breaks recursive code far from the parser: validators, serialisers, the
-   database's JSON, and Python's json module itself at about 1,000 levels). The check is linear in
-   the body's size (`json_depth`); a large body is checked in the thread pool.
+   database's JSON, and Python's json module itself at about 1,000 levels). So is a number of more
+   than `MAX_NUMBER_DIGITS` digits (Python refuses to convert an integer past 4,300 digits with a
+   ValueError, not a JSON error). The check is linear in the body's size (`json_scan`); a large body
+   is checked in the thread pool.
+4. Time and duplicates: a body whose next part does not come within `body_timeout_s` is a 408 (the
+   connection closed); two X-API-Key headers are a 400 (which one counts would be an accident).
+   The request head has its own timeout in the server (app/api/connections.py).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import re
 from urllib.parse import parse_qsl
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from starlette.concurrency import run_in_threadpool
@@ -32,7 +38,7 @@ from starlette.routing import Match, Mount
 from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.errors import BodyTooLarge, TrackedSend, send_error
+from app.api.errors import BodyTimeout, BodyTooLarge, TrackedSend, send_error
 from app.control.geometry import FieldError
 from app.registry.keys import MISSING_KEY, KeyRefused
 
@@ -43,6 +49,11 @@ AUTH_PREFIXES = ("/api/v1/", "/ui/")
 PUBLIC_PATHS = {"/api/v1/health", "/api/v1/metrics"}
 #: Deeper JSON than this is refused (the deepest legitimate body, a union of polygons, is about 7).
 MAX_JSON_DEPTH = 64
+#: Longer digit runs in a JSON number are refused: Python converts integers of at most 4,300 digits
+#: (beyond it json.loads raises a ValueError that no parser reports as bad JSON: it was a 500 on the
+#: routes that parse by hand), and no number the API reads needs more than a double's 17 significant
+#: digits (an exact decimal expansion of a double has up to 767; 1,000 leaves them all).
+MAX_NUMBER_DIGITS = 1000
 #: Bodies up to this size are checked on the event loop (a few milliseconds at most); larger ones in
 #: the thread pool (10-100 ms per MiB), so that a large body does not hold up other requests.
 INLINE_CHECK_BYTES = 64 * 1024
@@ -58,7 +69,21 @@ _STEP[[0x5D, 0x7D]] = -1
 
 
 def json_depth(raw: bytes) -> int:
-    """How deep a JSON parser reading `raw` left to right would nest arrays and objects, in O(n).
+    """How deep a JSON parser reading `raw` left to right would nest arrays and objects, in O(n)
+    (`json_scan`'s first figure)."""
+    return json_scan(raw)[0]
+
+
+class JsonShape(NamedTuple):
+    depth: int
+    longest_number: int  # the longest run of digits outside strings
+    commas: int  # outside strings: a lower bound of the values a text holds, whatever its whitespace
+
+
+def json_scan(raw: bytes) -> JsonShape:
+    """The `JsonShape` of a JSON text, in O(n).
+
+    The depth is how deep a JSON parser reading `raw` left to right would nest arrays and objects.
 
     Exact for valid JSON. For any other text it is the depth reached before the first closing
     bracket without an opening one (where every parser stops): brackets inside strings do not
@@ -71,7 +96,7 @@ def json_depth(raw: bytes) -> int:
     """
     data = np.frombuffer(raw, np.uint8)
     if not data.size:
-        return 0
+        return JsonShape(0, 0, 0)
     index = np.arange(data.size, dtype=np.int32)
     # A byte is escaped when the run of backslashes just before it has odd length.
     last_other = np.maximum.accumulate(np.where(data != _BACKSLASH, index, -1))
@@ -80,17 +105,33 @@ def json_depth(raw: bytes) -> int:
     run_before[1:] = index[:-1] - last_other[:-1]
     quotes = (data == _QUOTE) & (run_before % 2 == 0)
     in_string = np.cumsum(quotes, dtype=np.int32) % 2 == 1  # a quote itself counts as inside
-    steps = np.where(in_string | (run_before % 2 == 1), 0, _STEP[data])
+    outside = ~in_string & (run_before % 2 == 0)
+    steps = np.where(outside, _STEP[data], 0)
     depth = np.cumsum(steps, dtype=np.int32)
     stray = np.flatnonzero(depth < 0)
     if stray.size:
         depth = depth[: stray[0]]
-    return int(depth.max(initial=0))
+    # A digit run outside strings is (part of) a number literal: its length is its index minus that of
+    # the last byte before it that is not a digit.
+    digit = outside & (data >= 0x30) & (data <= 0x39)
+    last_other_than_digit = np.maximum.accumulate(np.where(digit, -1, index))
+    digits = int((index - last_other_than_digit).max(where=digit, initial=0))
+    return JsonShape(int(depth.max(initial=0)), digits, int(np.count_nonzero(outside & (data == 0x2C))))
 
 
 def json_depth_exceeds(raw: bytes, limit: int = MAX_JSON_DEPTH) -> bool:
     """Whether the JSON text nests arrays/objects deeper than `limit` (see `json_depth`)."""
     return json_depth(raw) > limit
+
+
+def json_body_problem(raw: bytes) -> str | None:
+    """Why the gate refuses this JSON body before any parser sees it (too deep, a number too long), or None."""
+    depth, digits, _ = json_scan(raw)
+    if depth > MAX_JSON_DEPTH:
+        return f"nested deeper than {MAX_JSON_DEPTH} levels"
+    if digits > MAX_NUMBER_DIGITS:
+        return f"holds a number of {digits:,} digits, more than {MAX_NUMBER_DIGITS:,}"
+    return None
 
 
 def loads_bounded(text: str | bytes, limit: int = MAX_JSON_DEPTH) -> Any:
@@ -117,8 +158,9 @@ class RequestGate:
     """
 
     def __init__(self, app: ASGIApp, authenticate: Callable[[str], Any], json_limit: int, upload_limit: int,
-                 routes: list[Any] | None = None):
+                 routes: list[Any] | None = None, body_timeout_s: float | None = None):
         self.app = app
+        self.body_timeout_s = body_timeout_s
         self.authenticate = authenticate
         self.json_limit = json_limit
         self.upload_limit = upload_limit
@@ -183,14 +225,20 @@ class RequestGate:
             else:  # the app's 404 (or its redirect to the path with/without a slash): no body read
                 await self.app(scope, receive, send)
             return
+        if sum(name == b"x-api-key" for name, _ in scope["headers"]) > 1:
+            # which one would count is the server's accident (dict() below keeps the last, Starlette the first)
+            await send_error(send, 400, "more than one X-API-Key header", [FieldError("X-API-Key", "sent more than once")],
+                             close=True)
+            return
         headers = dict(scope["headers"])
         if self._needs_key(path) and method != "OPTIONS":
             key = headers.get(b"x-api-key", b"").decode("latin-1")
             if not key:
                 await send_error(send, 401, MISSING_KEY)
                 return
+            remembered = getattr(self.authenticate, "remembered", None)  # app/api/key_cache.py: no thread hop
             try:
-                principal = await run_in_threadpool(self.authenticate, key)
+                principal = (remembered(key) if remembered else None) or await run_in_threadpool(self.authenticate, key)
             except KeyRefused as exc:
                 await send_error(send, 401, str(exc))
                 return
@@ -220,20 +268,19 @@ class RequestGate:
         tracked = TrackedSend(send)
         try:
             if _may_be_json(ctype):
-                body = await _read_all(receive, limit)
-                too_deep = (await run_in_threadpool(json_depth_exceeds, body) if len(body) > INLINE_CHECK_BYTES
-                            else json_depth_exceeds(body))
-                if too_deep:
-                    reason = f"nested deeper than {MAX_JSON_DEPTH} levels"
+                body = await _read_all(receive, limit, self.body_timeout_s)
+                reason = (await run_in_threadpool(json_body_problem, body) if len(body) > INLINE_CHECK_BYTES
+                          else json_body_problem(body))
+                if reason is not None:
                     await send_error(send, 422, f"(body): {reason}", [FieldError("(body)", reason)])
                     return
                 await self.app(scope, _replay(body, receive), tracked)
             else:
-                await self.app(scope, _counted(receive, limit), tracked)
-        except BodyTooLarge as exc:
+                await self.app(scope, _counted(receive, limit, self.body_timeout_s), tracked)
+        except (BodyTooLarge, BodyTimeout) as exc:
             if tracked.started:
                 raise
-            await send_error(send, 413, str(exc.detail), close=True)
+            await send_error(send, exc.status_code, str(exc.detail), close=True)
 
 
 def flat_routes(routes: list[Any]) -> list[Any]:
@@ -252,10 +299,22 @@ def _may_be_json(ctype: str) -> bool:
     return not ctype.split(";", 1)[0].strip().startswith("multipart/")
 
 
-async def _read_all(receive: Receive, limit: int) -> bytes:
+async def _receive_within(receive: Receive, timeout_s: float | None) -> Message:
+    """The next message of a request body; `BodyTimeout` when none came within `timeout_s` (a client
+    that stops sending half-way would otherwise hold its connection and buffers for ever)."""
+    if timeout_s is None:
+        return await receive()
+    try:
+        async with asyncio.timeout(timeout_s):
+            return await receive()
+    except TimeoutError:
+        raise BodyTimeout(timeout_s) from None
+
+
+async def _read_all(receive: Receive, limit: int, timeout_s: float | None = None) -> bytes:
     chunks, size = [], 0
     while True:
-        message = await receive()
+        message = await _receive_within(receive, timeout_s)
         if message["type"] != "http.request":
             break  # a disconnect: the app sees an empty body and its own receive reports the disconnect
         chunk = message.get("body", b"")
@@ -281,12 +340,15 @@ def _replay(body: bytes, receive: Receive) -> Receive:
     return replay
 
 
-def _counted(receive: Receive, limit: int) -> Receive:
-    received = 0
+def _counted(receive: Receive, limit: int, timeout_s: float | None = None) -> Receive:
+    received, finished = 0, False
 
     async def counted() -> Message:
-        nonlocal received
-        message = await receive()
+        nonlocal received, finished
+        if finished:  # after the body: the app waits for the disconnect, which may take any time
+            return await receive()
+        message = await _receive_within(receive, timeout_s)
+        finished = message["type"] != "http.request" or not message.get("more_body", False)
         if message["type"] == "http.request":
             received += len(message.get("body", b""))
             if received > limit:

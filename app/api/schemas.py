@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import datetime as dt
-import math
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StrictBool, create_model, field_validator
 
+from app.api.json_bounds import MAX_FREE_JSON_BYTES, MAX_FREE_JSON_DEPTH, MAX_FREE_JSON_ELEMENTS, free_json_problem
 from app.control.geometry import AssemblyObject
 from app.registry.agent_layout import ACTIVATIONS, MAX_HIDDEN_LAYERS, MAX_PARAMETERS, MAX_WIDTH
 
@@ -19,12 +19,16 @@ DbId = Annotated[int, Field(ge=1, le=MAX_ID)]
 #: with the part's size (alpha of a 0.2 mm radius, 0.5 mm deep cylinder is about 3.4e5 rad/(N m)), so no
 #: upper bound is physical; one here made the API refuse to list what its own pipeline had stored.
 Positive = Field(gt=0, allow_inf_nan=False)
+#: What a gain may be where it enters (POST /controllers), in m/N or rad/(N m): wide enough for any
+#: physical part (the presets and the seed registry span 2.2e-7 to 4.4; the 0.2 mm cylinder above is
+#: 3.4e5), narrow enough that ETCL's products and ratios stay finite (1e308 was stored, then every
+#: job that used it failed on a non-finite number). Answers keep `Positive`: the pipeline's own
+#: results are listed whatever they are.
+MIN_GAIN, MAX_GAIN = 1e-12, 1e12
+GainInput = Field(ge=MIN_GAIN, le=MAX_GAIN, allow_inf_nan=False)
 #: A name or label: no control characters (PostgreSQL text cannot hold NUL; the geometry's `name` has the same rule).
 ShortText = Annotated[str, Field(max_length=200, pattern=r"^[^\x00-\x1f]*$")]
 
-
-#: How deep `metrics` may nest (the request gate bounds a whole JSON body at 64).
-MAX_METRICS_DEPTH = 32
 
 
 class Page(BaseModel, Generic[T]):
@@ -73,6 +77,12 @@ class GainsModel(BaseModel):
     gamma: float = Positive
 
 
+#: `GainsModel` as a client sends it (POST /controllers): each gain within [MIN_GAIN, MAX_GAIN].
+GainsInput = create_model("GainsInput", __base__=GainsModel, __doc__=f"Compliance gains K, each in [{MIN_GAIN:g}, "
+                          f"{MAX_GAIN:g}]: m/N for x, y, z; rad/(N m) for alpha, beta, gamma.",
+                          **{name: (float, GainInput) for name in GainsModel.model_fields})
+
+
 class ControllerCreate(BaseModel):
     """A source controller: gains for a stored object. As multipart, `gains` and `metrics` are JSON text
     fields and `actor`/`critic` are safetensors files (both or neither)."""
@@ -85,25 +95,20 @@ class ControllerCreate(BaseModel):
     )
     object_id: DbId
     name: ShortText = ""
-    gains: GainsModel
+    gains: GainsInput  # type: ignore[valid-type]
     metrics: dict[str, Any] = Field(default_factory=dict, description=(
-        "Free-form evaluation figures, except `network`: the agent's layout is read from the uploaded weights "
+        f"Free-form evaluation figures (at most {MAX_FREE_JSON_BYTES:,} bytes as compact JSON, "
+        f"{MAX_FREE_JSON_ELEMENTS:,} elements, {MAX_FREE_JSON_DEPTH} levels; lists of controllers carry them "
+        "only with include=metrics), except `network`: the agent's layout is read from the uploaded weights "
         f"(at most {MAX_HIDDEN_LAYERS} hidden layers of at most {MAX_WIDTH} units, {MAX_PARAMETERS:,} parameters in "
         f"actor and critic) and stored here; a declared `network` (obs_dim, act_dim, hidden, activation: "
         f"{', '.join(ACTIVATIONS)}) must agree with the weights, and a controller without an agent has none."))
 
     @field_validator("metrics")
     @classmethod
-    def _finite(cls, v: dict[str, Any]) -> dict[str, Any]:
-        # iterative, with a depth bound: a recursive walk of a deeply nested value was a 500
-        todo: list[tuple[Any, int]] = [(v, 1)]
-        while todo:
-            x, depth = todo.pop()
-            if depth > MAX_METRICS_DEPTH:
-                raise ValueError(f"nested deeper than {MAX_METRICS_DEPTH} levels")
-            if isinstance(x, float) and not math.isfinite(x):
-                raise ValueError("NaN and infinite numbers are not JSON")
-            todo.extend((y, depth + 1) for y in (x.values() if isinstance(x, dict) else x if isinstance(x, list) else ()))
+    def _bounded(cls, v: dict[str, Any]) -> dict[str, Any]:
+        if (reason := free_json_problem(v)) is not None:
+            raise ValueError(reason)
         return v
 
 
@@ -131,6 +136,14 @@ class ControllerOut(BaseModel):
     created_at: dt.datetime
 
 
+class ControllerListItem(ControllerOut):
+    """A controller in a list: its free-form `metrics` only when asked for (`include=metrics`), so that a
+    page's size does not grow with what clients stored there."""
+
+    metrics: dict[str, Any] | None = Field(  # type: ignore[assignment]
+        None, description="Null unless the list was asked for include=metrics; GET /controllers/{id} always has it.")
+
+
 class EtclReference(BaseModel):
     controller_id: int
     object_id: int
@@ -149,6 +162,11 @@ class EtclOut(BaseModel):
     spread: dict[str, float] = Field(description="(max - min) / mean of the references' predictions.")
 
 
+#: Most sources one job may name (each is a teacher: its similarity part, its agent in memory), and the
+#: most its default takes.
+MAX_SOURCES = 64
+
+
 class ReconfigurationCreate(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
@@ -156,7 +174,11 @@ class ReconfigurationCreate(BaseModel):
     )
     target_object_id: DbId
     source_controller_ids: list[DbId] | None = Field(
-        None, min_length=1, max_length=64, description="Default: every source controller in the registry."
+        None, min_length=1, max_length=MAX_SOURCES, description=f"At most {MAX_SOURCES}. Default: the registry's "
+        f"source controllers nearest the target's geometry, at most {MAX_SOURCES} (all of them when there are no "
+        "more): nearest by ETCL's extrapolation, the sum over x, y, z, alpha, beta of |log(plant gain of the "
+        "source's object / plant gain of the target)|, ties by id; sources whose stored gains give no finite "
+        "ETCL prediction for this target are left out. The job's params list the ids chosen, in id order.",
     )
     method: Literal["wdpd", "equal", "most", "least", "direct", "schedule"] = Field(
         "wdpd",
@@ -189,7 +211,8 @@ class ReconfigurationCreate(BaseModel):
     scan_starts: int = Field(
         16, ge=1, le=256, description="Seeded starts per scale of the constant scan (x1/8 to x2 of the ETCL gains), "
         "which picks the best constant and measures the stable limit that bounds the schedule.")
-    with_direct_baseline: bool = Field(
+    # strict: the schema says boolean, and pydantic's lax mode took 0 and "yes" as one (schemathesis found it)
+    with_direct_baseline: StrictBool = Field(
         False, description="Also train directly on the target with the same budget, for the learning-curve comparison."
     )
 

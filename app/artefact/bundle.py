@@ -12,8 +12,8 @@ One zip file:
 - `policy.safetensors`: the actor's weights (for retraining), or the schedule's parameters.
 - `ros2_controllers.yaml`: the gains as a ros2_control admittance-style parameter file with bounds.
 - `README.md`: what the controller is for and how to run it.
-- `refit_runtime/`: the runtime (this package's app/artefact/runtime.py, app/control/controller.py and
-  app/control/schedule.py, numpy and onnxruntime only), importable from the zip itself: the bundle runs
+- `refit_runtime/`: the runtime (this package's app/artefact/runtime.py, app/artefact/manifest.py (the
+  manifest's schema), app/control/controller.py and app/control/schedule.py, numpy and onnxruntime only), importable from the zip itself: the bundle runs
   without the service and without this package installed.
 - `manifest.sha256`: the sha256 of manifest.json's bytes (the manifest covers the rest).
 
@@ -102,7 +102,7 @@ def export_onnx(graph: PolicyGraph) -> bytes:
 RUNTIME_PACKAGE = "refit_runtime"
 #: the runtime's modules: where each lives in this package (its imports of each other become relative)
 _RUNTIME_MODULES = {"controller.py": "control/controller.py", "schedule.py": "control/schedule.py",
-                    "runtime.py": "artefact/runtime.py"}
+                    "manifest.py": "artefact/manifest.py", "runtime.py": "artefact/runtime.py"}
 _RUNTIME_INIT = '''"""The Refit controller runtime, shipped inside the bundle (numpy and onnxruntime only).
 
     import sys; sys.path.insert(0, "controller.zip")   # this bundle: Python imports from the zip

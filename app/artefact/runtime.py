@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
-import json
 import struct
 import zipfile
 from dataclasses import dataclass
@@ -27,15 +26,15 @@ from typing import Any, BinaryIO
 import numpy as np
 import onnxruntime as ort
 
+from app.artefact.manifest import (  # noqa: F401 - FORMAT, FORMAT_VERSION and POLICY_ONNX are read from here too
+    FORMAT, FORMAT_VERSION, MAX_MANIFEST_BYTES, POLICY_ONNX, ManifestError, member_name_problem, parse,
+)
 from app.control.controller import ControllerConfig, MHCCController, decouple
 
-FORMAT = "refit-controller-bundle"
-FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 #: sha256 (hex) of manifest.json's exact bytes: the manifest lists every other file's digest, and this
 #: member covers the manifest itself, so a changed byte anywhere in the bundle is caught
 MANIFEST_DIGEST = "manifest.sha256"
-POLICY_ONNX = "policy.onnx"
 ONNX_INPUT = "observation"
 ONNX_OUTPUT = "revision_factors"
 
@@ -61,24 +60,55 @@ MAX_TOTAL_BYTES = 64 << 20
 MAX_RATIO = 100
 RATIO_FLOOR = 1 << 20
 _END_RECORD = struct.Struct("<4sHHHHIIH")  # the zip's end of central directory record
+#: zip64's end of central directory locator (right before the end record) and its record (right before
+#: the locator, without extensible data: where Python's zipfile reads them)
+_ZIP64_LOCATOR = struct.Struct("<4sIQI")
+_ZIP64_RECORD = struct.Struct("<4sQHHIIQQQQ")
+#: a central directory entry takes 46 bytes and a name; a bundle's names are short
+MAX_DIRECTORY_BYTES = MAX_MEMBERS * 1024
+
+
+def _end_record_at(data: bytes) -> int:
+    """Where the end record starts in `data` (the file's last bytes), found as zipfile finds it: at the
+    very end when there is no comment, else the last signature in the tail; -1 when there is none."""
+    at = len(data) - _END_RECORD.size
+    if at >= 0 and data[at:at + 4] == b"PK\x05\x06" and data[-2:] == b"\x00\x00":
+        return at
+    at = data.rfind(b"PK\x05\x06")
+    return at if at >= 0 and len(data) - at >= _END_RECORD.size else -1
+
+
+def _check_declared(entries: int, directory_bytes: int, where: str) -> None:
+    if entries > MAX_MEMBERS or directory_bytes > MAX_DIRECTORY_BYTES:
+        raise BundleError(f"{where}: declares {entries:,} entries in {directory_bytes:,} bytes of directory; a bundle "
+                          f"has at most {MAX_MEMBERS} (refused before reading them)")
 
 
 def _check_directory(fp: BinaryIO, where: str) -> None:
-    """The bundle's size and what its end record declares (entries, directory size), before zipfile
-    parses the directory: a directory of a million entries would cost memory to parse."""
+    """The bundle's size and what its end records declare (entries, directory size), before zipfile
+    parses the directory: a directory of a million entries costs seconds and memory to parse.
+    zipfile takes the zip64 record's figures whenever the zip64 locator is there (the classic
+    record's may then be the 0xFFFF markers), so those are the ones checked then."""
     size = fp.seek(0, io.SEEK_END)
     if size > MAX_BUNDLE_BYTES:
         raise BundleError(f"{where}: {size:,} bytes; a bundle may have at most {MAX_BUNDLE_BYTES:,}")
-    tail = min(size, _END_RECORD.size + 0xFFFF)  # the record, then a comment of at most 64 KiB
+    zip64 = _ZIP64_LOCATOR.size + _ZIP64_RECORD.size
+    tail = min(size, zip64 + _END_RECORD.size + 0xFFFF)  # the records, then a comment of at most 64 KiB
     fp.seek(size - tail)
     data = fp.read(tail)
-    at = data.rfind(b"PK\x05\x06")
-    if at < 0 or len(data) - at < _END_RECORD.size:
+    at = _end_record_at(data)
+    if at < 0:
         raise BundleError(f"{where}: not a readable bundle (no zip directory)")
-    _, _, _, _, entries, directory_bytes, _, _ = _END_RECORD.unpack_from(data, at)
-    if entries > MAX_MEMBERS or directory_bytes > MAX_MEMBERS * 1024:
-        raise BundleError(f"{where}: declares {entries:,} entries in {directory_bytes:,} bytes of directory; a bundle "
-                          f"has at most {MAX_MEMBERS} (refused before reading them)")
+    locator = at - _ZIP64_LOCATOR.size
+    if locator >= 0 and data[locator:locator + 4] == b"PK\x06\x07":
+        if locator < _ZIP64_RECORD.size or data[at - zip64:at - zip64 + 4] != b"PK\x06\x06":
+            raise BundleError(f"{where}: not a readable bundle (a zip64 locator without its record)")
+        record = _ZIP64_RECORD.unpack_from(data, at - zip64)
+        on_this_disk, total, directory_bytes = record[6], record[7], record[8]
+        _check_declared(max(on_this_disk, total), directory_bytes, f"{where} (zip64 end record)")
+    else:
+        _, _, _, _, entries, directory_bytes, _, _ = _END_RECORD.unpack_from(data, at)
+        _check_declared(entries, directory_bytes, where)
     fp.seek(0)
 
 
@@ -86,6 +116,10 @@ def _check_members(infos: list[zipfile.ZipInfo], where: str) -> None:
     """Every member's declared size, compression and ratio, against the bounds, before inflating one."""
     if len(infos) > MAX_MEMBERS:
         raise BundleError(f"{where}: {len(infos)} entries; a bundle has at most {MAX_MEMBERS}")
+    for info in infos:  # first: the messages below show names
+        problem = member_name_problem(info.orig_filename.removesuffix("/") if info.is_dir() else info.orig_filename)
+        if problem:
+            raise BundleError(f"{where}: member {info.orig_filename!r} refused: its name {problem}")
     names = [i.filename for i in infos]
     if len(set(names)) != len(names):
         raise BundleError(f"{where}: names {sorted({n for n in names if names.count(n) > 1})[0]} twice")
@@ -96,6 +130,9 @@ def _check_members(infos: list[zipfile.ZipInfo], where: str) -> None:
         if info.file_size > MAX_MEMBER_BYTES:
             raise BundleError(f"{where}: {info.filename} declares {info.file_size:,} bytes uncompressed; a bundle member "
                               f"may have at most {MAX_MEMBER_BYTES:,} (refused before inflating)")
+        if info.filename == MANIFEST and info.file_size > MAX_MANIFEST_BYTES:
+            raise BundleError(f"{where}: {MANIFEST} declares {info.file_size:,} bytes; a manifest may have at most "
+                              f"{MAX_MANIFEST_BYTES:,} (refused before inflating)")
         ratio = info.file_size / max(info.compress_size, 1)
         if info.file_size > RATIO_FLOOR and ratio > MAX_RATIO:
             raise BundleError(f"{where}: {info.filename} would inflate {ratio:,.0f}x ({info.compress_size:,} -> "
@@ -127,9 +164,8 @@ def read_verified(path: str | Path | BinaryIO) -> tuple[dict[str, Any], dict[str
             fp = stack.enter_context(open(path, "rb")) if isinstance(path, (str, Path)) else path
             _check_directory(fp, where)
             zf = stack.enter_context(zipfile.ZipFile(fp))
-            infos = [i for i in zf.infolist() if not i.is_dir()]
-            _check_members(infos, where)
-            files = {i.filename: _inflate(zf, i, where) for i in infos}
+            _check_members(zf.infolist(), where)
+            files = {i.filename: _inflate(zf, i, where) for i in zf.infolist() if not i.is_dir()}
     except BundleError:
         raise
     except (zipfile.BadZipFile, OSError, zipfile.LargeZipFile) as exc:
@@ -141,16 +177,10 @@ def read_verified(path: str | Path | BinaryIO) -> tuple[dict[str, Any], dict[str
     if files[MANIFEST_DIGEST].strip() != sha256(files[MANIFEST]).encode():
         raise BundleError(f"{path}: {MANIFEST} was changed (its sha256 does not match {MANIFEST_DIGEST})")
     try:
-        manifest = json.loads(files[MANIFEST])
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BundleError(f"{path}: {MANIFEST} is not valid JSON ({exc})") from None
-    if manifest.get("format") != FORMAT:
-        raise BundleError(f"{path}: format {manifest.get('format')!r} is not {FORMAT!r}")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise BundleError(
-            f"{path}: format version {manifest.get('format_version')!r} is not supported (this runtime reads {FORMAT_VERSION})"
-        )
-    digests = manifest.get("files", {})
+        manifest = parse(files[MANIFEST])
+    except ManifestError as exc:
+        raise BundleError(f"{path}: {MANIFEST}: {exc}") from None
+    digests = manifest["files"]
     extra = sorted(set(files) - set(digests) - {MANIFEST, MANIFEST_DIGEST})
     if extra:
         raise BundleError(f"{path}: files not listed in the manifest: {', '.join(extra)}")

@@ -15,7 +15,26 @@ from pathlib import Path
 
 import numpy as np
 
+from app.artefact.manifest import ManifestError, dataclass_schema
 from app.artefact.runtime import Controller
+
+
+def check_simulation(manifest: dict) -> None:
+    """What `run_bundle` reads beyond the runtime's schema (app/artefact/manifest.py), which the runtime
+    cannot check without the rest of this package: the object's geometry and the environment's
+    configuration. Raises ManifestError naming the field."""
+    from app.control.geometry import GeometryError, load_assembly_object
+    from app.sim.env import EnvConfig
+
+    try:
+        load_assembly_object(manifest["object"])
+    except GeometryError as exc:  # its errors name the fields inside the object
+        if not exc.errors:
+            raise ManifestError("object", str(exc)) from None
+        raise ManifestError(f"object.{exc.errors[0].field}", exc.errors[0].reason) from None
+    except (TypeError, ValueError) as exc:
+        raise ManifestError("object", str(exc)) from None
+    dataclass_schema(EnvConfig)(manifest["environment"], "environment")
 
 
 def run_bundle(bundle: str | Path, episodes: int, on_episode: Callable[[int, int], None] | None = None) -> dict:

@@ -33,7 +33,7 @@ FLATTEN_REL_TOL = 1e-4
 FLATTEN_TOL_MM = 1e-3
 #: Lines, arcs, curves and outlines a drawing may have (modelspace entities of the types read here).
 MAX_ENTITIES = 5_000
-#: Points all outlines together may flatten to (the contract keeps at most 10,000 after simplifying).
+#: Points all outlines together may flatten to (the contract keeps at most 4,096 after simplifying: `MAX_VERTICES`).
 MAX_POINTS = 200_000
 #: How long ezdxf may search for closed loops among loose lines and arcs.
 LOOP_SEARCH_S = 2.0

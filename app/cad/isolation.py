@@ -135,6 +135,7 @@ class CadPool:
         self.limits = limits
         self._lock = threading.Lock()
         self._idle: list[_Worker] = []
+        self._busy: set[_Worker] = set()  # running a job now (`close` ends them too)
         self._started = False
         self._free = threading.Semaphore(limits.workers)
         self._admitted = threading.BoundedSemaphore(limits.workers + limits.queue_max)
@@ -175,17 +176,28 @@ class CadPool:
             self._start_locked()  # all at once: the others warm up while this job runs
             ready = [w for w in self._idle if w.poll_ready(0)]
             if not self._idle:  # a replacement failed to start (Popen raised): start one for this job
-                return _Worker(self.limits)
+                worker = _Worker(self.limits)
+                self._busy.add(worker)
+                return worker
             worker = (ready or self._idle)[0]
             self._idle.remove(worker)
+            self._busy.add(worker)
             return worker
 
     def _give_back(self, worker: _Worker) -> None:
         with self._lock:
-            self._idle.append(worker)
+            self._busy.discard(worker)
+            if self._started:  # not after `close`: a job that ends then ends its worker too
+                self._idle.append(worker)
+                return
+        worker.kill()
 
     def _replace(self, worker: _Worker) -> None:
         worker.kill()
+        with self._lock:
+            self._busy.discard(worker)
+            if not self._started:
+                return
         self._give_back(_Worker(self.limits))
 
     def _run_on(self, worker: _Worker, data: bytes, filename: str, options: ImportOptions, what: str) -> ImportResult:
@@ -234,11 +246,13 @@ class CadPool:
         return f"{what} ended its worker (exit status {code}); the file is refused"
 
     def close(self) -> None:
-        """Stop every worker (idle ones; a job in flight ends its own when its socket closes)."""
+        """Stop every worker, busy ones too (`refit serve` calls it when it stops: a worker spinning in
+        native code would otherwise outlive it by up to its CPU-time limit); a job then in flight is
+        answered as a crash. A later job starts the workers again."""
         with self._lock:
-            idle, self._idle = self._idle, []
+            workers, self._idle, self._busy = [*self._idle, *self._busy], [], set()
             self._started = False
-        for w in idle:
+        for w in workers:
             w.kill()
 
 
@@ -255,7 +269,8 @@ def cad_pool(limits: CadLimits) -> CadPool:
 
 
 @atexit.register
-def _close_pools() -> None:
+def close_pools() -> None:
+    """Stop every pool's workers (at exit, and when `refit serve` stops)."""
     for pool in list(_pools.values()):
         pool.close()
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import typer
 
-from app.cli import artefact_cmds, geometry_cmds, learning_cmds, schedule_cmds, service_cmds, sim_cmds, worker_cmds
+from app.cli import (artefact_cmds, geometry_cmds, learning_cmds, schedule_cmds, service_cmds, sim_cmds, store_cmds,
+                     worker_cmds)
 
 app = typer.Typer(
     name="refit",
@@ -17,7 +18,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for module in (geometry_cmds, sim_cmds, learning_cmds, schedule_cmds, service_cmds, worker_cmds, artefact_cmds):
+for module in (geometry_cmds, sim_cmds, learning_cmds, schedule_cmds, service_cmds, store_cmds, worker_cmds, artefact_cmds):
     module.register(app)
 
 

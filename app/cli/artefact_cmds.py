@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, NoReturn, Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from app.cli._common import console, fail, print_json
@@ -45,18 +46,33 @@ def build(
     console.print(f"wrote {out} ({out.stat().st_size} bytes) for {manifest['object']['name']}")
 
 
-def _verified(bundle: Path):
-    from app.artefact.runtime import BundleError, read_verified
+def _refuse(exc: Exception) -> NoReturn:
+    """Exit 2 with the refusal; escaped, since a bundle's names and values are not rich markup."""
+    fail(escape(str(exc)))
+
+
+def _verified(bundle: Path) -> tuple[dict, dict[str, bytes]]:
+    """The bundle's manifest and files, after every check that `verify` makes: the digests, the
+    manifest's schema, and what the simulation reads (so that `inspect` and `run` find every field)."""
+    from app.artefact.manifest import ManifestError
+    from app.artefact.runtime import MANIFEST, BundleError, read_verified
+    from app.artefact.simulate import check_simulation
 
     try:
-        return read_verified(bundle)
+        manifest, files = read_verified(bundle)
     except BundleError as exc:
-        fail(str(exc))
+        _refuse(exc)
+    try:
+        check_simulation(manifest)
+    except ManifestError as exc:
+        _refuse(f"{bundle}: {MANIFEST}: {exc}")
+    return manifest, files
 
 
 @artefact_app.command("verify")
 def verify(bundle: Annotated[Path, typer.Argument(metavar="BUNDLE")]) -> None:
-    """Check the format version and every file's sha256; exit non-zero if anything changed."""
+    """Check the zip's directory, every file's sha256 and the manifest's fields; exit 2 with the reason
+    if anything is changed or missing."""
     manifest, files = _verified(bundle)
     console.print(f"[green]ok[/]: {bundle} (format {manifest['format']} v{manifest['format_version']}, "
                   f"{len(manifest['files'])} files verified)")
@@ -72,19 +88,24 @@ def inspect_cmd(
     if as_json:
         print_json(manifest)
         return
-    t = Table(title=f"{bundle.name}: {manifest['object']['name']}")
+    from app.control.controller import ControllerConfig
+
+    period_s = ControllerConfig.from_dict(manifest["controller"]).control_period_s  # a field left out: its default
+    t = Table(title=escape(f"{bundle.name}: {manifest['object']['name']}"))
     t.add_column("key")
     t.add_column("value")
-    t.add_row("format", f"{manifest['format']} v{manifest['format_version']}")
-    t.add_row("gains", ", ".join(f"{k} {v:.3g}" for k, v in manifest["gains"].items()))
-    t.add_row("control period", f"{manifest['controller']['control_period_s'] * 1e3:.1f} ms")
-    t.add_row("lineage", json.dumps({k: v for k, v in manifest["lineage"].items() if k != "similarity_weights"}))
     ev = manifest.get("evaluation") or {}
-    if ev:
-        t.add_row("evaluation", f"success {ev.get('success_rate', 0):.0%} over {ev.get('starts')} starts, "
-                                f"mean force {ev.get('mean_force_n', 0):.3g} N")
-    for name, digest in manifest["files"].items():
-        t.add_row(name, digest)
+    rows = [
+        ("format", f"{manifest['format']} v{manifest['format_version']}"),
+        ("gains", ", ".join(f"{k} {v:.3g}" for k, v in manifest["gains"].items())),
+        ("control period", f"{period_s * 1e3:.1f} ms"),
+        ("lineage", json.dumps({k: v for k, v in manifest["lineage"].items() if k != "similarity_weights"})),
+        *([("evaluation", f"success {ev.get('success_rate', 0):.0%} over {ev.get('starts')} starts, "
+                          f"mean force {ev.get('mean_force_n', 0):.3g} N")] if ev else []),
+        *manifest["files"].items(),
+    ]
+    for key, value in rows:  # the manifest's text is the bundle's, not rich markup
+        t.add_row(escape(key), escape(value))
     console.print(t)
 
 
@@ -97,13 +118,17 @@ def run(
     """Drive the MuJoCo environment with the bundle's runtime and print a summary."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from app.artefact.runtime import BundleError
     from app.artefact.simulate import run_bundle
 
     _verified(bundle)
     with Progress(TextColumn("episodes"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeRemainingColumn(), console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("run", total=episodes)
-        summary = run_bundle(bundle, episodes, on_episode=lambda k, n: bar.update(task, completed=k))
+        try:
+            summary = run_bundle(bundle, episodes, on_episode=lambda k, n: bar.update(task, completed=k))
+        except BundleError as exc:  # what only loading shows: a policy.onnx that onnxruntime refuses, ...
+            _refuse(exc)
     if as_json:
         print_json(summary)
     else:

@@ -30,6 +30,7 @@ def serve(
     import uvicorn
 
     from app.api import create_app
+    from app.api.connections import bounded_http_protocol
     from app.settings import get_settings
 
     try:
@@ -53,15 +54,43 @@ def serve(
     if worker and not settings.broker_url:
         from app.cli.worker_cmds import EmbeddedWorker
 
-        embedded = EmbeddedWorker(on_exit=_lease_freer(settings, dispatcher)).start()
+        free = _lease_freer(settings, dispatcher)
+        embedded = EmbeddedWorker(on_exit=free, on_stop=lambda pid: free(pid, stopped=True)).start()
+    server = _stopping_server(
+        # the header timeout closes connections that never finish a request head (app/api/connections.py)
+        uvicorn.Config(create_app(settings, dispatcher=dispatcher), host=host, port=port, log_level=log_level,
+                    http=bounded_http_protocol(settings.header_timeout_s), timeout_keep_alive=settings.keep_alive_s),
+        on_signal=embedded.stop_soon if embedded is not None else None)
     # uvicorn shuts down on SIGTERM and then raises the signal again with the handler that was there
-    # before it: make that handler an exit, so that the `finally` below stops the embedded worker.
+    # before it: make that handler an exit, so that the `finally` below runs.
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
-        uvicorn.run(create_app(settings, dispatcher=dispatcher), host=host, port=port, log_level=log_level)
+        server.run()
+    except KeyboardInterrupt:  # SIGINT, raised again after the shutdown (uvicorn.run swallows it too)
+        pass
     finally:
         if embedded is not None:
-            embedded.stop()
+            embedded.stop()  # (waits for the stop that the signal began)
+        from app.cad.isolation import close_pools
+
+        close_pools()  # the CAD workers, busy ones too, before the interpreter's exit
+    if not server.started:
+        raise SystemExit(3)  # uvicorn.run's exit status when the server did not start (a port in use)
+
+
+def _stopping_server(config, on_signal):  # noqa: ANN001, ANN202 - uvicorn is imported by `serve` only
+    """uvicorn's server, which also calls `on_signal` the moment SIGTERM or SIGINT arrives: the embedded
+    worker then stops (and its job goes back to the queue) while uvicorn's graceful shutdown waits for
+    open connections (event streams too), instead of after it."""
+    import uvicorn
+
+    class StoppingServer(uvicorn.Server):
+        def handle_exit(self, sig: int, frame) -> None:  # noqa: ANN001
+            if on_signal is not None:
+                on_signal()
+            super().handle_exit(sig, frame)
+
+    return StoppingServer(config)
 
 
 def _announce(settings, host: str, port: int) -> None:
@@ -96,18 +125,22 @@ def _active_keys(url: str) -> int:
 
 def _lease_freer(settings, dispatcher):  # noqa: ANN001, ANN202
     """What the embedded supervisor calls when its worker exits: that worker's jobs go back to the
-    queue at once (not when the lease expires) and their messages are sent again."""
+    queue at once (not when the lease expires) and their messages are sent again (to the embedded
+    broker's folder, where the next start finds them when serve is stopping). `stopped`: serve stopped
+    the worker itself, so the start is not counted against the job's attempts."""
     import socket
 
-    from app.pipeline.jobs import free_process_leases
+    from app.pipeline.jobs import free_process_leases, hand_back_process_jobs
     from app.registry.db import database_for
 
     db = database_for(settings)
     host = socket.gethostname()
 
-    def free(pid: int) -> None:
-        for job_id in free_process_leases(db, host, pid):
-            typer.echo(f"job {job_id}: re-queued, its worker (pid {pid}) exited", err=True)
+    def free(pid: int, stopped: bool = False) -> None:
+        freed = hand_back_process_jobs(db, host, pid) if stopped else free_process_leases(db, host, pid)
+        said = f"serve stopped its worker (pid {pid})" if stopped else f"its worker (pid {pid}) exited"
+        for job_id in freed:
+            typer.echo(f"job {job_id}: re-queued, {said}", err=True)
             try:
                 dispatcher.dispatch(job_id)
             except Exception:  # noqa: BLE001 - the dispatcher retries it

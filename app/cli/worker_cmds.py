@@ -37,12 +37,14 @@ def worker_argv(name: str, loglevel: str = "INFO") -> list[str]:
 
 
 def _end_with_parent() -> None:
-    """Ask Linux to send SIGTERM when the parent dies, even by SIGKILL (no orphaned embedded worker)."""
+    """Ask Linux to kill this worker when its parent dies, even by SIGKILL (no orphaned embedded worker).
+    SIGKILL, not SIGTERM: Celery's warm shutdown on SIGTERM would first finish the running job, for
+    minutes, as an orphan; killed, its job goes back to the queue when the next `refit serve` starts."""
     parent = os.environ.get(PARENT_PID_ENV)
     if not parent or not sys.platform.startswith("linux"):
         return
     libc = ctypes.CDLL(None, use_errno=True)
-    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM) != 0:
+    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL) != 0:
         return
     if os.getppid() != int(parent):  # the parent died before the request above took effect
         raise SystemExit(0)
@@ -66,23 +68,30 @@ class EmbeddedWorker:
 
     A worker that exits while the API runs (a crash, the OOM killer, a `kill`) is started again after
     a pause that doubles up to a minute, so jobs do not sit `queued` behind a dead worker; every exit
-    is logged with its status. `stop` ends it with SIGTERM (Celery's warm shutdown), then SIGKILL.
+    is logged with its status. `stop` ends it within `grace_s` and a moment: SIGTERM (Celery's warm
+    shutdown, which an idle worker finishes at once), then SIGKILL to its process group (the worker
+    and the processes its stage started), then `on_stop` hands its job back.
     """
 
     def __init__(self, name: str = "embedded@%h", loglevel: str = "WARNING", max_pause_s: float = 60.0,
-                 on_exit: Callable[[int], None] | None = None):
+                 on_exit: Callable[[int], None] | None = None, on_stop: Callable[[int], None] | None = None):
         self.argv = [sys.executable, "-m", "app.cli", "worker", "--name", name, "--loglevel", loglevel]
         self.max_pause_s = max_pause_s
         #: called with the pid of a worker that exited while the API runs (`refit serve` frees its leases)
         self.on_exit = on_exit
+        #: called with the pid of the worker that `stop` ended (`refit serve` hands its job back)
+        self.on_stop = on_stop
         self.restarts = 0  # how many times a worker was started again
         self.process: subprocess.Popen | None = None
         self._stopping = threading.Event()
         self._lock = threading.Lock()
+        self._stop_lock = threading.Lock()  # a second `stop` (serve's `finally` after its signal) waits for the first
         self._watcher = threading.Thread(target=self._watch, name="refit-embedded-worker", daemon=True)
 
     def _spawn(self) -> subprocess.Popen:
-        return subprocess.Popen(self.argv, env={**os.environ, PARENT_PID_ENV: str(os.getpid())})
+        # its own session: its process group is it and what it starts (killed together by `stop`), and a
+        # Ctrl-C in serve's terminal reaches serve alone, which then stops the worker
+        return subprocess.Popen(self.argv, env={**os.environ, PARENT_PID_ENV: str(os.getpid())}, start_new_session=True)
 
     def start(self) -> EmbeddedWorker:
         self.process = self._spawn()
@@ -111,18 +120,36 @@ class EmbeddedWorker:
                 self.process = self._spawn()
                 self.restarts += 1
 
-    def stop(self, timeout_s: float = 15.0) -> None:
-        with self._lock:
-            self._stopping.set()
-        proc = self.process
-        if proc is None or proc.poll() is not None:
-            return
-        proc.terminate()
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    def stop(self, grace_s: float = 3.0) -> None:
+        """End the worker (idempotent, thread-safe): `grace_s` for a warm shutdown, which an idle worker
+        finishes at once and a busy one not before its job ends, then SIGKILL to its process group."""
+        with self._stop_lock:
+            with self._lock:
+                self._stopping.set()
+                proc = self.process
+            if proc is None or proc.returncode is not None:  # never started, or already stopped
+                return
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(grace_s)
+                except subprocess.TimeoutExpired:
+                    log.warning("embedded worker (pid %s) is still busy after %.0f s; killing it", proc.pid, grace_s)
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)  # also what it started (evaluation and search pools)
+            except ProcessLookupError:  # the group is gone already
+                pass
             proc.wait()
+            if self.on_stop is not None:
+                try:
+                    self.on_stop(proc.pid)
+                except Exception:  # noqa: BLE001 - the reapers of the next start free the lease instead
+                    log.exception("handing back the jobs of worker %s failed", proc.pid)
+
+    def stop_soon(self) -> None:
+        """`stop` from a thread of its own: what serve calls from its signal handler, so that the worker
+        stops while uvicorn closes its connections."""
+        threading.Thread(target=self.stop, name="refit-embedded-worker-stop", daemon=True).start()
 
 
 def register(app: typer.Typer) -> None:

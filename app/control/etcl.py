@@ -14,13 +14,14 @@ With several references, each one's prediction is reported and the gains are the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
 import numpy as np
 
 from app.control.fpm import COMPONENTS, DIMENSIONS, plant_gains, shape_scales
-from app.control.geometry import Assembly
+from app.control.geometry import Assembly, FieldError, GeometryError
 
 Law = Literal["theorem", "paper"]
 LAWS: tuple[str, ...] = ("theorem", "paper")
@@ -101,18 +102,44 @@ class EtclResult:
         }
 
 
-def reconfigure(target: Assembly, references: list[Reference], law: Law = "theorem") -> EtclResult:
-    """Predict the target's critically stable gains from one or more tuned references."""
+def _usable_law_gain(assembly: Assembly, law: Law, field: str) -> dict[str, float]:
+    """`law_gain`, refused naming `field` (a prefix) where a component is zero or not finite: ETCL
+    divides by the target's and multiplies by the reference's, so either would make inf or NaN.
+
+    Within the contract's bounds only a friction of 0 gives a zero (the theorem law's z plant gain is
+    mu k R L s_z); an object stored before the bounds (a modulus of 1e-300) can give an underflow."""
+    gains = law_gain(assembly, law)
+    for c, v in gains.items():
+        if not (math.isfinite(v) and v > 0):
+            if c == "z" and law == "theorem" and assembly.mu == 0:
+                raise GeometryError([FieldError(f"{field}material.friction", "0 gives a zero z plant gain (mu k R L s_z), "
+                                                "from which the theorem law cannot scale K_z: use a friction above 0 or law=paper")])
+            raise GeometryError([FieldError(f"{field}material.foundation_modulus_n_per_m3",
+                                            f"the {c} plant gain is {v!r}, outside float range: the object's numbers "
+                                            f"(k = {assembly.k!r} N/m^3) are outside the contract's bounds")])
+    return gains
+
+
+def reconfigure(target: Assembly, references: list[Reference], law: Law = "theorem", reference_field: str = "references") -> EtclResult:
+    """Predict the target's critically stable gains from one or more tuned references.
+
+    A zero or non-finite plant gain, or a prediction that is not a positive finite number (gains
+    stored before their bounds), is a `GeometryError` naming the target's field or
+    ``{reference_field}.{i}``, never an inf or NaN in the answer."""
     if not references:
         raise ValueError("references: at least one reference (object with tuned gains) is needed")
-    g_target = law_gain(target, law)
+    g_target = _usable_law_gain(target, law, "")
     predictions = []
     per_reference = []
-    for ref in references:
-        g_ref = law_gain(ref.assembly, law)
+    for i, ref in enumerate(references):
+        g_ref = _usable_law_gain(ref.assembly, law, f"{reference_field}.{i}.")
         k_ref = ref.gains.as_dict()
         pred = {c: k_ref[c] * g_ref[c] / g_target[c] for c in COMPONENTS}
         pred["gamma"] = k_ref["gamma"]
+        if bad := [d for d, v in pred.items() if not (math.isfinite(v) and v > 0)]:
+            raise GeometryError([FieldError(f"{reference_field}.{i}", f"the gains of reference {ref.assembly.name!r} "
+                                            f"predict {', '.join(f'{d} = {pred[d]!r}' for d in bad)} for this object: "
+                                            "its stored gains are outside what an upload accepts now")])
         predictions.append(pred)
         per_reference.append(
             {
@@ -123,7 +150,8 @@ def reconfigure(target: Assembly, references: list[Reference], law: Law = "theor
         )
     stacked = {d: np.array([p[d] for p in predictions]) for d in DIMENSIONS}
     gains = Gains(**{d: float(v[0] if len(v) == 1 else np.exp(np.mean(np.log(v)))) for d, v in stacked.items()})
-    spread = {d: float((v.max() - v.min()) / v.mean()) for d, v in stacked.items()}
+    # (max - min) / mean as max / mean - min / mean: finite for any positive finite predictions
+    spread = {d: float(v.max() / v.mean() - v.min() / v.mean()) for d, v in stacked.items()}
     return EtclResult(law=law, gains=gains, per_reference=per_reference, spread=spread)
 
 

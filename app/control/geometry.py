@@ -14,10 +14,17 @@ two layers, so a CLI user and a REST client read the same message.
 Coordinates may be given in any frame: the peg axis is the line of area centroids, so the resolved
 outline is recentred on the centroid. Circles are resolved to 1,024-gons (relative error of the
 shape scale s_x about 1.6e-6, see docs/method.md).
+
+Resolution is bounded before it starts (`section_cost`): every section costs the vertices its outline
+can have (a circle its 1,024-gon's), a union its parts' cost plus the crossings their outlines can
+have, and an object that costs more than `MAX_VERTICES` in all is refused naming `section`, so that
+no request can buy seconds of shapely time with a few kilobytes of JSON (issue 31).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -31,12 +38,26 @@ from shapely.geometry.polygon import orient
 
 MIN_SIZE_MM = 0.1
 MAX_SIZE_MM = 1000.0
-MAX_VERTICES = 10_000
+#: The most one object's geometry may cost, in vertices (`section_cost`); also the most a polygon or a
+#: regular polygon may have. Resolving an object within it takes at most about 15 ms of CPU (a
+#: 4,096-vertex star polygon, the slowest shape found; docs/results/step19_geometry-cost.json). The
+#: presets cost at most 2,068 (B1: two circles and a bar), the CAD tests' unions as much.
+MAX_VERTICES = 4_096
+#: Sections (parts and unions together) one object may hold: a union's pairwise crossing count is
+#: quadratic in its parts, so their number is bounded before anything is counted.
+MAX_SECTIONS = 256
 #: Segments per quarter circle when a circle is resolved to a polygon (1,024 vertices in all).
 CIRCLE_QUAD_SEGS = 256
+CIRCLE_VERTICES = 4 * CIRCLE_QUAD_SEGS
 #: Default material: the foundation modulus that puts the paper's cuboid gain K_x = 3.39e-5 m/N
 #: near critical stability (method.md section 3), and a steel-on-steel-like friction coefficient.
 DEFAULT_FOUNDATION_MODULUS = 1.3e8
+#: The foundation modulus k an object may have [N/m^3]: from a very soft foam (1e3, five decades below
+#: the default 1.3e8) to well past steel's contact stiffness (E / 1 mm ~ 2e14 would be a rigid wall;
+#: 1e14 is the old upper bound). Within it and the size bounds every plant gain k R L s lies between
+#: about 1e-20 and 1e15, so ETCL's products and ratios with gains of 1e-12 to 1e12 stay far inside
+#: float64 (1e-300 was stored, and its ETCL divided by an underflowed zero: issue 31).
+MIN_FOUNDATION_MODULUS, MAX_FOUNDATION_MODULUS = 1e3, 1e14
 DEFAULT_FRICTION = 0.3
 
 SizeMM = Annotated[
@@ -94,10 +115,10 @@ class Material(BaseModel):
     model_config = ConfigDict(extra="forbid")
     foundation_modulus_n_per_m3: float = Field(
         DEFAULT_FOUNDATION_MODULUS,
-        gt=0,
-        le=1e14,
+        ge=MIN_FOUNDATION_MODULUS,
+        le=MAX_FOUNDATION_MODULUS,
         allow_inf_nan=False,
-        description="Winkler foundation modulus k [N/m^3]: normal pressure per metre of interference.",
+        description="Winkler foundation modulus k [N/m^3]: normal pressure per metre of interference, 1e3 to 1e14.",
     )
     friction: float = Field(DEFAULT_FRICTION, ge=0, le=2, allow_inf_nan=False, description="Coulomb coefficient mu.")
 
@@ -259,8 +280,106 @@ class ResolvedSection:
         return (a + b) / 2, normal, length
 
 
+# ---------------------------------------------------------------------------------------------
+# Cost: what resolving a section tree can take, counted from the spec before shapely sees it.
+
+
+@dataclass(frozen=True)
+class _Cost:
+    """What a section can cost: the vertices its outline can have, the work of resolving it (its
+    vertices plus the crossings of every union in it), its bounding box in its parent's frame
+    (x0, y0, x1, y1), and whether its outline is convex (or a circle: one 1,024-gon scaled)."""
+
+    vertices: int
+    work: int
+    box: tuple[float, float, float, float]
+    convex: bool
+    circle: bool = False
+
+
+def _crossings(a: _Cost, b: _Cost) -> int:
+    """The most points at which the outlines of two parts of a union can cross (each a new vertex,
+    and between non-convex parts each enclosed cell a hole that the overlay builds).
+
+    Disjoint boxes: none. Two circles are homothets of one 1,024-gon (the same vertex angles), and
+    homothetic convex outlines cross at most twice. A segment crosses a convex outline at most
+    twice: a convex part and an n-vertex one 2 n, two convex ones 2 min(n, m). Two non-convex
+    outlines: every pair of edges (two interleaved combs of 1,000 vertices cross in 250,000 points
+    and take shapely 2 s, the cost that counting vertices alone would miss).
+    """
+    if a.box[0] > b.box[2] or b.box[0] > a.box[2] or a.box[1] > b.box[3] or b.box[1] > a.box[3]:
+        return 0
+    if a.circle and b.circle:
+        return 2
+    if a.convex and b.convex:
+        return 2 * min(a.vertices, b.vertices)
+    if a.convex or b.convex:
+        return 2 * (b.vertices if a.convex else a.vertices)
+    return a.vertices * b.vertices
+
+
+def _cost(section: _Section) -> _Cost:
+    ox, oy = section.offset_mm
+    if isinstance(section, CircleSection):
+        r = section.radius_mm
+        cost = _Cost(CIRCLE_VERTICES, CIRCLE_VERTICES, (-r, -r, r, r), convex=True, circle=True)
+    elif isinstance(section, RectangleSection):
+        w, h = section.width_mm / 2, section.height_mm / 2
+        cost = _Cost(4, 4, (-w, -h, w, h), convex=True)
+    elif isinstance(section, RegularPolygonSection):
+        r = section.circumradius_mm
+        cost = _Cost(section.sides, section.sides, (-r, -r, r, r), convex=True)
+    elif isinstance(section, PolygonSection):
+        xs, ys = [x for x, _ in section.vertices_mm], [y for _, y in section.vertices_mm]
+        n = len(section.vertices_mm)
+        cost = _Cost(n, n, (min(xs), min(ys), max(xs), max(ys)), convex=False)
+    elif isinstance(section, UnionSection):
+        parts = [_cost(p) for p in section.parts]
+        crossings = sum(_crossings(a, b) for a, b in itertools.combinations(parts, 2))
+        box = (min(p.box[0] for p in parts), min(p.box[1] for p in parts),
+               max(p.box[2] for p in parts), max(p.box[3] for p in parts))
+        cost = _Cost(sum(p.vertices for p in parts) + crossings, sum(p.work for p in parts) + crossings, box, convex=False)
+    else:  # pragma: no cover - pydantic refuses unknown kinds first
+        raise GeometryError([FieldError("section", "unknown section kind")])
+    x0, y0, x1, y1 = cost.box
+    return dataclasses.replace(cost, box=(x0 + ox, y0 + oy, x1 + ox, y1 + oy))
+
+
+def _section_count(section: _Section, limit: int) -> int:
+    """How many sections the tree holds, counting no further than `limit + 1`."""
+    todo, count = [section], 0
+    while todo and count <= limit:
+        s = todo.pop()
+        count += 1
+        if isinstance(s, UnionSection):
+            todo.extend(s.parts)
+    return count
+
+
+def section_cost(section: _Section) -> int:
+    """The work of resolving `section`, in vertices: every outline's vertices (a circle's 1,024-gon),
+    plus for every union the crossings its parts' outlines can have (`_crossings`)."""
+    return _cost(section).work
+
+
+def check_cost(section: _Section) -> None:
+    """Refuse, naming `section`, a tree of more than `MAX_SECTIONS` sections or one that costs more than
+    `MAX_VERTICES`; linear in the tree's size, so it runs before any shapely call."""
+    if _section_count(section, MAX_SECTIONS) > MAX_SECTIONS:
+        raise GeometryError([FieldError("section", f"holds more than {MAX_SECTIONS} sections (parts and unions "
+                                                   f"in all), more than the bound of {MAX_SECTIONS}")])
+    work = section_cost(section)
+    if work > MAX_VERTICES:
+        raise GeometryError([FieldError("section", f"costs {work:,} vertices, more than the bound of {MAX_VERTICES:,} "
+                                                   f"(a circle counts {CIRCLE_VERTICES:,}; a union its parts and the "
+                                                   "crossings their outlines can have)")])
+
+
 def resolve(obj: AssemblyObject) -> ResolvedSection:
-    """Resolve the section tree to one outline and check what pydantic cannot; raise `GeometryError`."""
+    """Resolve the section tree to one outline and check what pydantic cannot; raise `GeometryError`.
+
+    The tree's cost is checked first (`check_cost`), so that resolution is bounded in time."""
+    check_cost(obj.section)
     errors: list[FieldError] = []
     poly = _section_polygon(obj.section, "section", errors)
     if poly is None:
@@ -290,18 +409,6 @@ def resolve(obj: AssemblyObject) -> ResolvedSection:
             ]
         )
     return resolved
-
-
-def _vertex_count(section: _Section) -> int:
-    if isinstance(section, PolygonSection):
-        return len(section.vertices_mm)
-    if isinstance(section, RegularPolygonSection):
-        return section.sides
-    if isinstance(section, RectangleSection):
-        return 4
-    if isinstance(section, UnionSection):
-        return sum(_vertex_count(p) for p in section.parts)
-    return 0
 
 
 @dataclass
@@ -349,8 +456,6 @@ def parse_assembly_object(data: dict[str, Any] | AssemblyObject) -> Assembly:
             spec = AssemblyObject.model_validate(data)
         except ValidationError as exc:
             raise GeometryError(field_errors_from_pydantic(exc)) from None
-    if _vertex_count(spec.section) > MAX_VERTICES:
-        raise GeometryError([FieldError("section", f"more than {MAX_VERTICES} vertices in all")])
     return Assembly(spec=spec, section=resolve(spec))
 
 

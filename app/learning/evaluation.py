@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 import gymnasium as gym
@@ -63,7 +64,7 @@ def evaluate_policy(env_fn: Callable[[], gym.Env], policy: Policy | None, starts
     }
 
 
-def _evaluate_task(task: dict) -> dict:
+def _evaluate_task(task: dict, on_start: Callable[[int, int], None] | None = None) -> dict:
     """One evaluation of `evaluate_concurrently`, in whatever process runs it (a policy on one torch
     thread in either, so that its numbers do not depend on where it ran)."""
     from app.learning.envs import peg_in_hole
@@ -71,11 +72,12 @@ def _evaluate_task(task: dict) -> dict:
     env_fn = peg_in_hole(task["object"], Gains.from_dict(task["gains"]))
     policy = task.get("policy")
     if policy is None:
-        return evaluate_policy(env_fn, None, int(task["starts"]))
+        return evaluate_policy(env_fn, None, int(task["starts"]), on_start=on_start)
     if "schedule" in policy:
         from app.control.schedule import GainSchedule
 
-        return evaluate_policy(env_fn, GainSchedule.from_dict(policy["schedule"]).action, int(task["starts"]))
+        return evaluate_policy(env_fn, GainSchedule.from_dict(policy["schedule"]).action, int(task["starts"]),
+                               on_start=on_start)
     import torch
 
     from app.learning.agent import load_agent
@@ -83,7 +85,7 @@ def _evaluate_task(task: dict) -> dict:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return evaluate_policy(env_fn, load_agent(policy["agent_dir"]).act, int(task["starts"]))
+        return evaluate_policy(env_fn, load_agent(policy["agent_dir"]).act, int(task["starts"]), on_start=on_start)
     finally:
         torch.set_num_threads(threads)
 
@@ -97,12 +99,15 @@ def _evaluate_in_pool(task: dict) -> dict:
 
 
 def evaluate_concurrently(tasks: dict[str, dict], processes: int = 1,
-                          on_done: Callable[[int, int], None] | None = None) -> dict[str, dict]:
+                          on_done: Callable[[int, int], None] | None = None,
+                          check: Callable[[], None] | None = None) -> dict[str, dict]:
     """`evaluate_policy` of several controllers on the same starts, over up to `processes` spawned
     processes (each evaluation is independent and resets from its own seeds, so the numbers are the
     same however they are spread). A task: {"object", "gains" (a dict), "starts", "policy"}, with
     policy None (the constant gains), {"schedule": GainSchedule dict} or {"agent_dir": path}.
-    `on_done(done, total)` is called in this process as evaluations finish. Fewer than
+    `on_done(done, total)` is called in this process as evaluations finish (and every 5 s), `check()`
+    after every start in this process and every second while the pool runs: it raises to stop them all
+    (a job's cancel; the pool's processes are ended, not left to finish their starts). Fewer than
     `POOL_MIN_EPISODES` episodes in all run in this process: a spawned process's imports and env
     build (about 1.5 s of CPU each) would cost more than the episodes."""
     from app.learning.schedule_episodes import POOL_MIN_EPISODES
@@ -112,7 +117,7 @@ def evaluate_concurrently(tasks: dict[str, dict], processes: int = 1,
     if processes <= 1 or len(names) <= 1 or episodes < POOL_MIN_EPISODES:
         out = {}
         for k, name in enumerate(names):
-            out[name] = _evaluate_task(tasks[name])
+            out[name] = _evaluate_task(tasks[name], on_start=(lambda _k, _n: check()) if check is not None else None)
             if on_done is not None:
                 on_done(k + 1, len(names))
         return out
@@ -123,13 +128,23 @@ def evaluate_concurrently(tasks: dict[str, dict], processes: int = 1,
     try:
         futures = {pool.submit(_evaluate_in_pool, tasks[name]): name for name in names}
         out, pending = {}, set(futures)
+        reported = time.monotonic()
         while pending:
-            done, pending = wait(pending, timeout=5.0, return_when=FIRST_COMPLETED)
+            done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
             for f in done:
                 out[futures[f]] = f.result()
-            if on_done is not None:  # also every 5 s while waiting: the caller renews its lease there
-                on_done(len(out), len(names))
+            if check is not None:
+                check()
+            if on_done is not None and (done or time.monotonic() - reported >= 5.0):
+                on_done(len(out), len(names))  # also every 5 s while waiting: the caller renews its lease there
+                reported = time.monotonic()
         return {name: out[name] for name in names}
+    except BaseException:
+        # a cancel (or an error): the running evaluations are of no use now, and one of 1,000 starts takes
+        # minutes; the executor has no public way to end its processes before Python 3.14's terminate_workers
+        for process in list((getattr(pool, "_processes", None) or {}).values()):
+            process.terminate()
+        raise
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
 

@@ -27,6 +27,9 @@ from app.control.schedule import GainSchedule
 _ENV: Any = None  # the pool worker's env (one per process, reused across episodes)
 #: fewer episodes than this run in this process: a pool's start (seconds of imports) would cost more
 POOL_MIN_EPISODES = 16
+#: most episodes a pool process takes at a time: results (and the caller's cancel check) come back at least
+#: this often (4 episodes, about half a second), and a pool shut down mid-batch waits for no more than that
+POOL_CHUNK_EPISODES = 4
 #: envs a process keeps for `cached_env` (one per object and gains; a worker may serve a few jobs in turn)
 CACHED_ENVS = 4
 _ENVS: "OrderedDict[str, Any]" = OrderedDict()
@@ -105,11 +108,14 @@ def _work(job: tuple) -> dict:
 
 
 class ScheduleEpisodes:
-    """Runs schedules on seeded starts of one object (the search's `EpisodeRunner`)."""
+    """Runs schedules on seeded starts of one object (the search's `EpisodeRunner`). `check()`, if given,
+    runs after every episode's result (a job's cancel check: it raises to stop the batch)."""
 
-    def __init__(self, assembly: dict, gains: dict | None = None, config: dict | None = None, processes: int = 1):
+    def __init__(self, assembly: dict, gains: dict | None = None, config: dict | None = None, processes: int = 1,
+                 check: Callable[[], Any] | None = None):
         self.assembly, self.gains, self.config = assembly, gains, config
         self.processes = max(1, int(processes))
+        self.check = check or (lambda: None)
         self._env = None
         self._pool: ProcessPoolExecutor | None = None
         self.episodes = 0
@@ -122,11 +128,18 @@ class ScheduleEpisodes:
 
                 self._pool = ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"),
                                                  initializer=_init, initargs=(self.assembly, self.gains, self.config))
-            flat = list(self._pool.map(_work, jobs, chunksize=max(1, len(jobs) // (4 * self.processes))))
+            chunksize = max(1, min(POOL_CHUNK_EPISODES, len(jobs) // (4 * self.processes)))
+            flat = []
+            for record in self._pool.map(_work, jobs, chunksize=chunksize):
+                flat.append(record)
+                self.check()
         else:
             if self._env is None:
                 self._env = _make_env(self.assembly, self.gains, self.config)
-            flat = [run_one(self._env, s, seed) for s, seed in jobs]
+            flat = []
+            for s, seed in jobs:
+                flat.append(run_one(self._env, s, seed))
+                self.check()
         self.episodes += len(jobs)
         n = len(seeds)
         return [flat[i * n:(i + 1) * n] for i in range(len(schedules))]

@@ -22,6 +22,7 @@ import logging
 import os
 import socket
 import threading
+import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -196,6 +197,42 @@ def heartbeat(
         raise JobCancelled(f"job {job_id} was cancelled")
 
 
+#: How often a stage's inner loop looks at the cancel flag (`CancelCheck`): a cancel takes effect within
+#: about this long plus the episode or batch that is running (issue 31: it took 75 s in the constant scan)
+CANCEL_CHECK_S = 1.0
+
+
+def check_cancel(db: Database, job_id: int, owner: str | None) -> None:
+    """Raise JobCancelled when the client asked the job to stop, LeaseLost when `owner` (if given) no longer
+    holds it: one read, no write (a heartbeat also writes progress and renews the lease)."""
+    with db.session() as s:
+        row = s.execute(select(Job.cancel_requested, Job.lease_owner, Job.state).where(Job.id == job_id)).one_or_none()
+    if row is None:
+        raise LeaseLost(f"job {job_id} no longer exists")
+    if row.cancel_requested:
+        raise JobCancelled(f"job {job_id} was cancelled")
+    if owner is not None and row.lease_owner != owner:
+        raise LeaseLost(f"job {job_id} is now held by {row.lease_owner}")
+
+
+class CancelCheck:
+    """`check_cancel` for a stage's inner loops (after every episode, every result of a pool, every wait):
+    call it as often as you like, it reads the job at most every `interval_s`."""
+
+    def __init__(self, db: Database, job_id: int, owner: str | None, interval_s: float = CANCEL_CHECK_S):
+        self.db, self.job_id, self.owner, self.interval_s = db, job_id, owner, interval_s
+        self._next = time.monotonic() + interval_s
+        self.reads = 0
+
+    def __call__(self, *_: object) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + self.interval_s
+        self.reads += 1
+        check_cancel(self.db, self.job_id, self.owner)
+
+
 def _holds(job: Job, owner: str | None) -> bool:
     """Whether `owner` may write this job: a worker only while it holds the lease; `None` (a similarity
     part, or the transport failing a job whose lease was given back) while the parts share the lease or
@@ -294,7 +331,7 @@ def free_leases(db: Database, identities: list[str], part_jobs: set[int], why: s
     return out
 
 
-def free_process_leases(db: Database, hostname: str, pid: int) -> list[int]:
+def free_process_leases(db: Database, hostname: str, pid: int, why: str = "exited") -> list[int]:
     """`free_leases` for the worker process `pid` on this host, which has exited (the embedded
     supervisor's call): its identity is host:pid:nonce, its presence row names its job."""
     from app.registry.models import WorkerPresence
@@ -306,11 +343,24 @@ def free_process_leases(db: Database, hostname: str, pid: int) -> list[int]:
             WorkerPresence.hostname == hostname, WorkerPresence.pid == pid)))
     owners |= {identity for identity, _ in rows}
     freed = free_leases(db, sorted(o for o in owners if o), {j for _, j in rows if j is not None},
-                        f"(pid {pid}) exited")
+                        f"(pid {pid}) {why}")
     from app.pipeline.presence import forget
 
     for identity, _ in rows:
         forget(db, identity)
+    return freed
+
+
+def hand_back_process_jobs(db: Database, hostname: str, pid: int) -> list[int]:
+    """`free_process_leases` for a worker that `refit serve` stopped because it was itself stopped
+    (SIGTERM, Ctrl-C): its jobs are queued again, and, as with `release`, that start is not counted
+    against `max_attempts` (restarting the service is not the job's failure). Returns the ids."""
+    freed = free_process_leases(db, hostname, pid, "was stopped with the service")
+    if freed:
+        with db.session() as s:
+            s.execute(update(Job).where(Job.id.in_(freed), Job.state == "queued", Job.attempts > 0)
+                      .values(attempts=Job.attempts - 1))
+            s.commit()
     return freed
 
 

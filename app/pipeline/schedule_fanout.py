@@ -32,7 +32,7 @@ import json
 import logging
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from sqlalchemy import and_, delete, func, or_, select, update
@@ -201,8 +201,9 @@ class ClusterEpisodes:
     """The search's `EpisodeRunner` on the cluster: the coordinator's side (module docstring)."""
 
     def __init__(self, ctx: PipelineContext, job_id: int, assembly: dict, gains: dict | None,
-                 chunk_episodes: int = CHUNK_EPISODES):
+                 chunk_episodes: int = CHUNK_EPISODES, check: Callable[[], Any] | None = None):
         self.ctx, self.job_id = ctx, job_id
+        self.check = check or (lambda: None)  # the job's cancel check, after each chunk and each wait
         self.env_spec = {"assembly": assembly, "gains": gains, "config": None}
         self.chunk_episodes = chunk_episodes
         self.episodes = 0
@@ -221,6 +222,7 @@ class ClusterEpisodes:
                 run_chunk(ctx.db, chunk, ctx.owner)
             else:  # the rest is running on other live workers
                 time.sleep(WAIT_POLL_S)
+            self.check()
             done = _records(ctx.db, ids)
         flat = [record for chunk_id in ids for record in done[chunk_id]]
         self.episodes += len(flat)

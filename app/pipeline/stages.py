@@ -89,10 +89,18 @@ def set_result(ctx: PipelineContext, job_id: int, key: str, value: Any) -> None:
 def run_etcl(ctx: PipelineContext, job: JobView) -> None:
     target = load_object(ctx.db, job.target_object_id)
     sources = [load_controller(ctx.db, cid) for cid in job.params["source_controller_ids"]]
-    res = reconfigure(target, [Reference(s.assembly, s.gains) for s in sources], job.params.get("law", "theorem"))
+    with np.errstate(over="ignore", under="ignore", divide="ignore", invalid="ignore"):
+        res = reconfigure(target, [Reference(s.assembly, s.gains) for s in sources], job.params.get("law", "theorem"))
     out = res.as_dict()
     for entry, src in zip(out["per_reference"], sources):
         entry["controller_id"] = src.id
+        # a source stored before the API bounded gains (1e308 overflows K * g_source / g_target) fails the
+        # job with its id here, not later as a JSON error of the result's write
+        if not all(np.isfinite(v) and v > 0 for v in entry["gains"].values()):
+            raise PipelineInputError(f"source_controller_ids: controller {src.id} ({src.name}): its gains give no "
+                                     "finite ETCL prediction for this target")
+    if not all(np.isfinite(v) and v > 0 for v in out["gains"].values()):
+        raise PipelineInputError("source_controller_ids: the sources' ETCL predictions have no finite geometric mean")
     set_result(ctx, job.id, "etcl", out)
 
 
@@ -354,13 +362,14 @@ def warm_start(job: JobView, sources: list, scan, cold_sigma: float, run, scan_c
 def schedule_runner(ctx: PipelineContext, job: JobView, assembly: dict, gains: dict):
     """Where the search's episodes run: on the cluster (REFIT_BROKER_URL set) over its workers, chunk by
     chunk (app/pipeline/schedule_fanout.py); embedded, on this worker's local process pool."""
+    check = jobs.CancelCheck(ctx.db, job.id, ctx.owner)  # after every episode: a cancel stops the scan too
     if ctx.settings.broker_url:
         from app.pipeline.schedule_fanout import ClusterEpisodes
 
-        return ClusterEpisodes(ctx, job.id, assembly, gains)
+        return ClusterEpisodes(ctx, job.id, assembly, gains, check=check)
     from app.learning.schedule_episodes import ScheduleEpisodes
 
-    return ScheduleEpisodes(assembly, gains, processes=search_processes(ctx))
+    return ScheduleEpisodes(assembly, gains, processes=search_processes(ctx), check=check)
 
 
 def run_schedule(ctx: PipelineContext, job: JobView) -> None:
@@ -474,7 +483,8 @@ def run_evaluate(ctx: PipelineContext, job: JobView) -> None:
         jobs.heartbeat(ctx.db, job.id, ctx.owner, ctx.lease_s, stage="evaluate", progress=progress("evaluate", k / n),
                        message=f"evaluation: {k} of {n} controllers on {starts} starts")
 
-    evaluated = evaluate_concurrently(tasks, processes=search_processes(ctx), on_done=on_done)
+    evaluated = evaluate_concurrently(tasks, processes=search_processes(ctx), on_done=on_done,
+                                      check=jobs.CancelCheck(ctx.db, job.id, ctx.owner))
     evaluation = evaluated.pop("policy", {})
     if job.kind == "train":
         evaluation["baselines"] = {"constant_etcl": evaluated["constant_etcl"]}

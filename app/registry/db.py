@@ -83,3 +83,11 @@ def database_for(settings) -> Database:  # noqa: ANN001 - app.settings.Settings
     return Database(settings.sqlalchemy_url, PostgresTimeouts(
         connect_s=settings.db_connect_timeout_s, statement_s=settings.db_statement_timeout_s,
         idle_in_transaction_s=settings.db_idle_in_transaction_timeout_s))
+
+
+def sqlite_write_lock(session: Session) -> None:
+    """On SQLite, begin the session's transaction holding the database's one write lock (a write
+    statement that changes nothing), so that what it reads next cannot be overtaken by another writer
+    before it commits; a no-op elsewhere (PostgreSQL: lock the rows, `with_for_update`)."""
+    if session.get_bind().dialect.name == "sqlite":
+        session.execute(text("UPDATE api_keys SET label = label WHERE 0 = 1"))

@@ -24,6 +24,7 @@ import secrets
 from sqlalchemy import select, text, update
 from sqlalchemy.orm import Session
 
+from app.registry.db import sqlite_write_lock
 from app.registry.models import SCOPES, ApiKey, utcnow
 
 KEY_PREFIX = "rk_"
@@ -165,8 +166,8 @@ def _lock_for_bootstrap(session: Session) -> None:
     so the table's constraint can no longer tell two replicas that they made the same key."""
     if session.get_bind().dialect.name == "postgresql":
         session.execute(text(f"SELECT pg_advisory_xact_lock({_BOOTSTRAP_LOCK})"))
-    else:  # SQLite: any write statement takes the database's one write lock until commit
-        session.execute(update(ApiKey).where(text("0 = 1")).values(label=ApiKey.label))
+    else:
+        sqlite_write_lock(session)
 
 
 def ensure_bootstrap_key(session: Session, plain: str) -> ApiKey:

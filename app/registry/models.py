@@ -116,6 +116,10 @@ class Job(Base):
         nullable=True, doc="The reaper re-queues a running job whose lease expired (its worker died)."
     )
     idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    api_key_id: Mapped[int | None] = mapped_column(
+        ForeignKey("api_keys.id", ondelete="SET NULL", name="fk_jobs_api_key_id"), nullable=True, index=True,
+        doc="The key that created it: its queued and running jobs count against that key's quota.",
+    )
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow, onupdate=utcnow)
     started_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)

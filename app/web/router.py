@@ -21,19 +21,21 @@ import threading
 from functools import lru_cache
 from importlib.util import find_spec
 from pathlib import Path
-from typing import Annotated
 
-from fastapi import APIRouter, Body, FastAPI, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import FileResponse, HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import Headers
 from starlette.types import Scope
 
 from app.api.deps import PathId, ReadKey, SessionDep
 from app.api.errors import ApiError
+from app.api.heavy import run_heavy, stored_drawing
 from app.api.routers import responses
+from app.api.routers.objects import assembly_spec_from_json
 from app.control.drawing import section_svg
-from app.control.geometry import AssemblyObject, parse_assembly_object
+from app.control.geometry import parse_assembly_object
 from app.registry.models import AssemblyObjectRow
 
 STATIC_DIR = Path(__file__).parent / "static"
@@ -171,19 +173,29 @@ def swagger_asset(name: str) -> FileResponse:
 
 
 @router.get("/ui/objects/{object_id}/section.svg", response_class=Response, responses=responses(404))
-def stored_section_svg(object_id: PathId, session: SessionDep, _: ReadKey, size_px: int = 200) -> Response:
-    """The stored object's cross-section with its centroid and the R_hat circle."""
-    row = session.get(AssemblyObjectRow, object_id)
+async def stored_section_svg(object_id: PathId, session: SessionDep, _: ReadKey, size_px: int = 200) -> Response:
+    """The stored object's cross-section with its centroid and the R_hat circle.
+
+    Drawn once per object and size, on the heavy-work pool, then served from memory (app/api/heavy.py):
+    a burst of reads of heavy objects neither re-resolves them nor takes the threads /health needs."""
+    row = await run_in_threadpool(session.get, AssemblyObjectRow, object_id)
     if row is None:
         raise ApiError(404, f"no object with id {object_id}")
     size = max(64, min(size_px, 800))
-    return Response(section_svg(parse_assembly_object(row.geometry).section, size_px=size, title=row.name), media_type=SVG)
+    return Response(await stored_drawing(row, size), media_type=SVG)
+
+
+def _draw_spec(raw: bytes) -> str:
+    spec = assembly_spec_from_json(raw)
+    return section_svg(parse_assembly_object(spec).section, size_px=200, title=spec.name)
 
 
 @router.post("/ui/section-preview.svg", response_class=Response, responses=responses())
-def preview_section_svg(spec: Annotated[AssemblyObject, Body()], _: ReadKey) -> Response:
-    """Draw a geometry that is not stored (the form's preview); bad geometry gets the API's 422 body."""
-    return Response(section_svg(parse_assembly_object(spec).section, size_px=200, title=spec.name), media_type=SVG)
+async def preview_section_svg(request: Request, _: ReadKey) -> Response:
+    """Draw a geometry that is not stored (the form's preview); bad geometry gets the API's 422 body.
+
+    The body is parsed, validated, resolved and drawn on the heavy-work pool, never on the event loop."""
+    return Response(await run_heavy(_draw_spec, await request.body()), media_type=SVG)
 
 
 def mount_web(app: FastAPI) -> None:

@@ -1,13 +1,16 @@
 """Controllers over HTTP: JSON and multipart registration, safetensors only, downloads with digests,
-and failures in the middle of an upload that leave no row and no file."""
+and failures in the middle of an upload that leave no row, and no file that the store's garbage
+collection does not reclaim (a request never deletes one: another may have stored the same bytes)."""
 
 from __future__ import annotations
 
 import base64
 import hashlib
 import json
+import os
 import pickle
 import socket
+import time
 from urllib.parse import urlparse
 
 import httpx
@@ -41,6 +44,26 @@ def _count(url: str, table: str) -> int:
         engine.dispose()
 
 
+def _reclaimed_by_the_collection(api_server, before: list[str]) -> list[str]:
+    """The files a failed request left: no row references them, so the store's garbage collection deletes
+    them once they are older than its grace period (they are made so here); the store is `before` again."""
+    from app.registry.db import Database
+    from app.registry.gc import collect_garbage
+    from app.registry.store import LocalArtefactStore
+
+    left = sorted(set(store_files(api_server.store_dir)) - set(before))
+    past = time.time() - 7200
+    for name in left:
+        os.utime(api_server.store_dir / name, (past, past))
+    db = Database(api_server.database_url)
+    try:
+        collect_garbage(db, LocalArtefactStore(api_server.store_dir), grace_s=3600)
+    finally:
+        db.dispose()
+    assert store_files(api_server.store_dir) == before
+    return left
+
+
 def test_json_registration_and_filters(client, obj):
     r = client.post("/api/v1/controllers", json={"object_id": obj["id"], "gains": GAINS, "metrics": {"success": 1.0}})
     assert r.status_code == 201, r.text
@@ -56,7 +79,6 @@ def test_json_registration_and_filters(client, obj):
     "body,field",
     [
         ({"gains": GAINS}, "object_id"),
-        ({"object_id": 10**9, "gains": GAINS}, "object_id"),
         ({"object_id": 1, "gains": {**GAINS, "x": -1}}, "gains.x"),
         ({"object_id": 1, "gains": {k: v for k, v in GAINS.items() if k != "gamma"}}, "gains.gamma"),
         ({"object_id": 1, "gains": GAINS, "colour": "red"}, "colour"),
@@ -68,6 +90,11 @@ def test_json_registration_errors_name_the_field(client, obj, body, field):
     r = client.post("/api/v1/controllers", content=json.dumps(body), headers={"content-type": "application/json"})  # NaN allowed through
     assert r.status_code == 422, r.text
     assert field in [e["field"] for e in r.json()["errors"]]
+
+
+def test_an_object_id_that_names_nothing_is_404_naming_it(client):
+    r = client.post("/api/v1/controllers", json={"object_id": 10**9, "gains": GAINS})
+    assert r.status_code == 404 and [e["field"] for e in r.json()["errors"]] == ["object_id"], r.text
 
 
 def test_a_schedule_out_of_its_bounds_is_refused_by_name_and_nothing_is_stored(client, obj):
@@ -119,7 +146,7 @@ def test_pickle_and_other_bytes_are_refused(client, obj, api_server):
 
 
 def test_invalid_critic_after_a_stored_actor_leaves_nothing(client, obj, api_server):
-    """The actor is valid and reaches the store; the critic fails: the actor's file must go again."""
+    """The actor is valid, the critic's data is cut short: refused before the actor is stored."""
     rows = _count(api_server.database_url, "controllers"), _count(api_server.database_url, "artefacts")
     before = store_files(api_server.store_dir)
     r = _upload(client, obj["id"], weights(11), weights(12, "critic")[:-10])  # its header is whole, its data cut short
@@ -129,7 +156,8 @@ def test_invalid_critic_after_a_stored_actor_leaves_nothing(client, obj, api_ser
 
 
 def test_database_failure_mid_upload_leaves_no_row_and_no_file(client, obj, api_server):
-    """A trigger makes the INSERT of the controller fail after both files were written to the store."""
+    """A trigger makes the INSERT of the controller fail after both files were written to the store: no row,
+    and the files wait for the garbage collection."""
     url = api_server.database_url
     engine = sa.create_engine(url)
     if url.startswith("sqlite"):
@@ -154,7 +182,7 @@ def test_database_failure_mid_upload_leaves_no_row_and_no_file(client, obj, api_
                 conn.execute(sa.text(stmt))
         engine.dispose()
     assert r.status_code == 500 and r.json()["detail"]
-    assert store_files(api_server.store_dir) == before
+    assert len(_reclaimed_by_the_collection(api_server, before)) == 2
     assert (_count(url, "controllers"), _count(url, "artefacts")) == rows
     ok = _upload(client, obj["id"], weights(21), weights(22, "critic"))  # the same upload works once the fault is gone
     assert ok.status_code == 201
@@ -206,4 +234,4 @@ def test_upload_idempotency(client, obj, api_server):
     before = store_files(api_server.store_dir)
     other = client.post("/api/v1/controllers", data=data, files=files(61), headers={"Idempotency-Key": key})
     assert other.status_code == 409
-    assert store_files(api_server.store_dir) == before  # the refused request's files are gone
+    assert len(_reclaimed_by_the_collection(api_server, before)) == 2  # the refused request's files

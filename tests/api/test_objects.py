@@ -120,7 +120,7 @@ def test_etcl_matches_the_library(client, law):
     assert r.json()["gains"] == pytest.approx(expected.gains.as_dict(), rel=1e-12)
     assert r.json()["per_reference"][0]["controller_id"] == ctrl["id"]
     missing = client.get(f"/api/v1/objects/{target['id']}/etcl", params={"reference": 10**9})
-    assert missing.status_code == 422 and missing.json()["errors"][0]["field"] == "reference"
+    assert missing.status_code == 404 and missing.json()["errors"][0]["field"] == "reference"
 
 
 def test_racing_requests_with_one_idempotency_key_make_one_object(client, api_server, keys):

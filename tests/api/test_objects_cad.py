@@ -44,8 +44,12 @@ def test_a_dxf_with_its_depth_name_and_units(client):
     ("notes.stl", b"meeting notes, not a mesh\n" * 10, {}, "file", "no triangle mesh"),
     ("part.step.txt", b"hello", {}, "file", "unknown file type"),
     ("disc.dxf", dxf_bytes(lambda m: m.add_circle((0, 0), 5)), {}, "depth_mm", "required"),
-    ("pin.stl", export(cylinder(), "stl"), {"depth_mm": "deep"}, "depth_mm", "not a finite number"),
-    ("pin.stl", export(cylinder(), "stl"), {"units": "furlong"}, "units", "unknown unit"),
+    ("pin.stl", export(cylinder(), "stl"), {"depth_mm": "deep"}, "depth_mm", "valid number"),
+    ("pin.stl", export(cylinder(), "stl"), {"depth_mm": "nan"}, "depth_mm", "finite number"),
+    ("pin.stl", export(cylinder(), "stl"), {"units": "furlong"}, "units", "'mm', 'cm'"),
+    # the form has the JSON contract's rules, as the OpenAPI form says (schemathesis found "" refused late)
+    ("pin.stl", export(cylinder(), "stl"), {"name": ""}, "name", "at least 1 character"),
+    ("pin.stl", export(cylinder(), "stl"), {"axis": "diagonal"}, "axis", "three numbers"),
     ("pin.stl", export(cylinder(), "stl"), {"clearance_mm": "9"}, "clearance_mm", "inscribed"),
     ("pin.stl", export(cylinder(), "stl"), {"colour": "red"}, "colour", "unknown field"),
 ])

@@ -46,13 +46,12 @@ def test_default_sources_are_all_sources(client, setup):
 @pytest.mark.parametrize(
     "body,field",
     [
-        ({"target_object_id": 10**9}, "target_object_id"),
-        ({"source_controller_ids": [10**9]}, "source_controller_ids.0"),
         ({"source_controller_ids": []}, "source_controller_ids"),
         ({"method": "magic"}, "method"),
         ({"episodes": 0}, "episodes"),
         ({"seed": -1}, "seed"),
         ({"similarity_samples": 0}, "similarity_samples"),
+        ({"with_direct_baseline": 0}, "with_direct_baseline"),  # a boolean, not a number (strict, as the schema says)
     ],
 )
 def test_bad_submissions_name_the_field(client, setup, body, field):
@@ -60,6 +59,29 @@ def test_bad_submissions_name_the_field(client, setup, body, field):
     r = client.post("/api/v1/reconfigurations", json={"target_object_id": target["id"], **body})
     assert r.status_code == 422, r.text
     assert field in [e["field"] for e in r.json()["errors"]]
+
+
+def test_ids_that_name_nothing_are_404_and_a_non_source_409_naming_the_field(client, setup, api_server):
+    """The schema admits any id; one that names nothing is a 404 (as schemathesis' positive-data check
+    expects), a controller that exists but is no source a 409 (it conflicts with what is stored)."""
+    import sqlalchemy as sa
+
+    target, src = setup
+    for body, field in (({"target_object_id": 10**9}, "target_object_id"),
+                        ({"target_object_id": target["id"], "source_controller_ids": [src["id"], 10**9]}, "source_controller_ids.1")):
+        r = client.post("/api/v1/reconfigurations", json=body)
+        assert r.status_code == 404 and [e["field"] for e in r.json()["errors"]] == [field], r.text
+    engine = sa.create_engine(api_server.database_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(sa.text("UPDATE controllers SET kind = 'reconfigured' WHERE id = :id"), {"id": src["id"]})
+        r = client.post("/api/v1/reconfigurations", json={"target_object_id": target["id"], "source_controller_ids": [src["id"]]})
+        assert r.status_code == 409 and [e["field"] for e in r.json()["errors"]] == ["source_controller_ids.0"], r.text
+        assert "not a source" in r.json()["detail"]
+    finally:
+        with engine.begin() as conn:
+            conn.execute(sa.text("UPDATE controllers SET kind = 'source' WHERE id = :id"), {"id": src["id"]})
+        engine.dispose()
 
 
 def test_same_submission_with_one_key_is_one_job(client, setup):

@@ -30,7 +30,7 @@ def test_failed_validation_leaves_no_file(tmp_path):
 
     with pytest.raises(ValueError):
         store.put(io.BytesIO(b"abc"), validate=refuse)
-    assert [p for p in tmp_path.rglob("*") if p.is_file()] == []
+    assert [p for p in tmp_path.rglob("*") if p.is_file() and p.suffix != ".lock"] == []  # the locks are made at start
 
 
 def test_corruption_is_detected_on_read(tmp_path):
@@ -45,7 +45,7 @@ def test_corruption_is_detected_on_read(tmp_path):
 @pytest.mark.parametrize("name", ["../../etc/passwd", "/etc/passwd", "a" * 63, "A" * 64, "g" * 64, "", "..", "ab/../" + "a" * 58, "a" * 64 + "\x00"])
 def test_names_cannot_leave_the_store(tmp_path, name):
     store = LocalArtefactStore(tmp_path)
-    for op in (store.get, store.exists, store.delete, store.path):
+    for op in (store.get, store.exists, store.path, lambda digest: store.delete_unclaimed(digest, claimed_before=0)):
         with pytest.raises(InvalidDigest):
             op(name)
 

@@ -52,7 +52,7 @@ def bundle(agent_dir, tmp_path_factory) -> Path:
 def test_bundle_layout_and_manifest(bundle):
     with zipfile.ZipFile(bundle) as zf:
         names = set(zf.namelist())
-    runtime = {f"refit_runtime/{m}" for m in ("__init__.py", "controller.py", "schedule.py", "runtime.py")}
+    runtime = {f"refit_runtime/{m}" for m in ("__init__.py", "controller.py", "schedule.py", "manifest.py", "runtime.py")}
     assert names == {"manifest.json", "manifest.sha256", "policy.onnx", "policy.safetensors", "ros2_controllers.yaml", "README.md",
                      *runtime}
     manifest, files = read_verified(bundle)
@@ -144,7 +144,7 @@ def test_unknown_format_version_is_refused(bundle, tmp_path):
         text = json.dumps(manifest).encode()
         zf.writestr("manifest.json", text)
         zf.writestr("manifest.sha256", hashlib.sha256(text).hexdigest())
-    with pytest.raises(BundleError, match="format version 99"):
+    with pytest.raises(BundleError, match="format_version: 99 is not supported"):
         Controller.load(bad)
 
 

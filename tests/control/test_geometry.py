@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from app.control.geometry import GeometryError, load_assembly_object, parse_assembly_object
+from app.control.geometry import MAX_VERTICES, GeometryError, load_assembly_object, parse_assembly_object
 
 
 def obj(section, **kw):
@@ -85,8 +85,8 @@ def test_union_of_touching_parts_is_one_piece():
         ({**obj({"kind": "circle", "radius_mm": 5}), "weight": 3}, "weight", "unknown field"),
         ({"section": {"kind": "circle", "radius_mm": 5}, "depth_mm": 20}, "name", "required"),
         (obj({"kind": "regular_polygon", "sides": 2, "circumradius_mm": 5}), "section.sides", "greater than or equal to 3"),
-        (obj({"kind": "polygon", "vertices_mm": [[math.cos(t / 1000), math.sin(t / 1000)] for t in range(10001)]}),
-         "section.vertices_mm", "at most 10000"),
+        (obj({"kind": "polygon", "vertices_mm": [[math.cos(t / 1000), math.sin(t / 1000)] for t in range(MAX_VERTICES + 1)]}),
+         "section.vertices_mm", f"at most {MAX_VERTICES}"),
         (obj({"kind": "union", "parts": [{"kind": "circle", "radius_mm": 5},
               {"kind": "polygon", "vertices_mm": [[0, 0], [10, 10], [10, 0], [0, 10]]}]}), "section.parts.1.vertices_mm", "not simple"),
         (obj({"kind": "circle", "radius_mm": 5}, depth_mm=float("inf")), "depth_mm", "finite"),
@@ -99,10 +99,10 @@ def test_bad_geometry_names_field_and_reason(data, field, fragment):
 
 
 def test_too_many_vertices_in_a_union_in_all():
-    ring = [[math.cos(2 * math.pi * t / 6000), math.sin(2 * math.pi * t / 6000)] for t in range(6000)]
+    ring = [[math.cos(2 * math.pi * t / 3000), math.sin(2 * math.pi * t / 3000)] for t in range(3000)]
     shifted = [[x + 0.5, y] for x, y in ring]
     errs = errors_of(obj({"kind": "union", "parts": [{"kind": "polygon", "vertices_mm": ring}, {"kind": "polygon", "vertices_mm": shifted}]}))
-    assert "10000" in errs["section"]
+    assert f"more than the bound of {MAX_VERTICES:,}" in errs["section"]
 
 
 def test_load_from_file_errors(tmp_path):

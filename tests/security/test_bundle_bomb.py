@@ -141,3 +141,167 @@ def test_declared_bounds(tmp_path, case):
         match = "names manifest.json twice"
     with pytest.raises(BundleError, match=match):
         read_verified(path)
+
+
+# Issue 31, item 7: the zip64 end record, the manifest's shape and depth, member names, missing fields.
+
+ZIP64_ENTRIES = 1_200_000
+
+
+def zip64_directory_bomb(path: Path, entries: int = ZIP64_ENTRIES) -> None:
+    """A zip whose classic end record declares 1 entry (48 bytes of directory: under every bound) and
+    whose zip64 end record, which zipfile reads instead whenever its locator is there, the `entries`
+    entries that its directory really holds (56 MB: parsing them took 8.3 s and 503 MB)."""
+    name = b"a"
+    entry = struct.pack("<4sHHHHHHIIIHHHHHII", b"PK\x01\x02", 45, 45, 0, 0, 0, 0x21, 0, 0, 0, len(name), 0, 0, 0, 0,
+                        0o644 << 16, 0) + name
+    local = struct.pack("<4sHHHHHIIIHH", b"PK\x03\x04", 20, 0, 0, 0, 0x21, 0, 0, 0, len(name), 0) + name
+    directory_bytes = len(entry) * entries
+    record = struct.pack("<4sQHHIIQQQQ", b"PK\x06\x06", 44, 45, 45, 0, 0, entries, entries, directory_bytes, len(local))
+    locator = struct.pack("<4sIQI", b"PK\x06\x07", 0, len(local) + directory_bytes, 1)
+    end = struct.pack("<4sHHHHIIH", b"PK\x05\x06", 0, 0, 1, 1, len(entry), len(local), 0)
+    with open(path, "wb") as f:
+        f.write(local)
+        f.write(entry * entries)
+        f.write(record + locator + end)
+
+
+def sha256_hex(data: bytes) -> str:
+    import hashlib
+
+    return hashlib.sha256(data).hexdigest()
+
+
+def manifest_bundle(path: Path, manifest: object, members: dict[str, bytes] | None = None, raw: bytes | None = None) -> Path:
+    """A bundle of `members` (default: a policy.onnx that verify does not load) with this manifest (or its
+    raw bytes) and the manifest's correct digest: only what is under test is wrong."""
+    members = {"policy.onnx": b"not an ONNX graph: verify does not load it"} if members is None else members
+    text = raw if raw is not None else json.dumps(manifest).encode()
+    digest = (sha256_hex(text) + "\n").encode()
+    write_zip(path, [(n, zipfile.ZIP_STORED, d, zlib.crc32(d), len(d))
+                     for n, d in {**members, "manifest.json": text, "manifest.sha256": digest}.items()])
+    return path
+
+
+def good_manifest(members: dict[str, bytes] | None = None) -> dict:
+    """Every field that the runtime, inspect and run read, in shape (what build_bundle writes, smaller)."""
+    from app.control.controller import ControllerConfig
+    from app.presets import preset
+
+    members = {"policy.onnx": b"not an ONNX graph: verify does not load it"} if members is None else members
+    return {"format": "refit-controller-bundle", "format_version": 1,
+            "files": {n: sha256_hex(d) for n, d in members.items()},
+            "object": preset("A", 1).assembly.to_dict(),
+            "gains": {"x": 8e-5, "y": 8e-5, "z": 4.8e-7, "alpha": 0.08, "beta": 0.08, "gamma": 0.0555},
+            "controller": ControllerConfig().to_dict(), "observation": {"divide_by": [1.0] * 12},
+            "policy": {"kind": "learned"}, "environment": {"max_steps": 400}, "lineage": {"sources": ["A1"]},
+            "evaluation": {"success_rate": 1.0, "starts": 3, "mean_force_n": 0.5}}
+
+
+@pytest.fixture(scope="module")
+def zip64_bomb(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("zip64") / "controller.zip"
+    zip64_directory_bomb(path)
+    return path
+
+
+def test_the_zip64_record_is_checked_before_zipfile_reads_the_directory(zip64_bomb, tmp_path):
+    """Before: the classic record's 1 entry passed, zipfile parsed the 1.2M entries of the zip64 record
+    (8.3 s, 503 MB), then the count was refused. Now refused from the record itself."""
+    start = time.perf_counter()
+    with pytest.raises(BundleError, match=r"\(zip64 end record\): declares 1,200,000 entries"):
+        read_verified(zip64_bomb)
+    assert time.perf_counter() - start < 0.2
+    proc, rss_kib = _verify(zip64_bomb)
+    assert proc.returncode == 2 and "declares 1,200,000 entries" in proc.stderr and "Traceback" not in proc.stderr
+    baseline, base_rss = _verify(tmp_path / "absent.zip")
+    assert rss_kib < base_rss + 50 * 1024, (rss_kib, base_rss)
+
+
+def _cli(monkeypatch, *args: str):
+    """`refit ARGS` in this process (a subprocess per case would cost a second of CPU each)."""
+    from typer.testing import CliRunner
+
+    from app.cli import app
+    from app.cli._common import err_console
+
+    monkeypatch.setattr(err_console, "width", 400)  # rich wraps at 80 columns otherwise
+    return CliRunner().invoke(app, list(args))
+
+
+def _refused(result) -> str:
+    """The message of a clean refusal: exit 2, no exception but the exit's."""
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), (result.exit_code, result.exception, result.output)
+    assert "Traceback" not in result.output
+    return result.output
+
+
+def test_a_bundle_with_every_field_verifies_inspects_and_runs_up_to_loading_its_policy(tmp_path, monkeypatch):
+    """The yardstick of the cases below: the same bundle, nothing wrong, passes verify and inspect; run
+    gets as far as loading policy.onnx (not a graph here) and refuses that cleanly."""
+    bundle = manifest_bundle(tmp_path / "good.zip", good_manifest())
+    ok = _cli(monkeypatch, "artefact", "verify", str(bundle))
+    assert ok.exit_code == 0 and "ok" in ok.output, ok.output
+    shown = _cli(monkeypatch, "artefact", "inspect", str(bundle))
+    assert shown.exit_code == 0 and "10.0 ms" in shown.output, shown.output
+    assert "policy.onnx does not load" in _refused(_cli(monkeypatch, "artefact", "run", str(bundle), "--episodes", "1"))
+
+
+@pytest.mark.parametrize("case", ["list", "deep", "deep999", "digits", "no controller", "no object name",
+                                  "controller type", "unknown controller field", "gains", "schedule", "divide_by",
+                                  "files not hex", "object geometry", "environment"])
+def test_a_manifest_of_the_wrong_shape_is_refused_with_exit_2_naming_the_problem(tmp_path, monkeypatch, case):
+    manifest, raw = good_manifest(), None
+    if case == "list":
+        manifest, expected = [manifest], "manifest.json: (manifest): must be a JSON object, got a list"
+    elif case == "deep":  # before: a RecursionError traceback, exit 1
+        raw, expected = b"[" * 100_000 + b"]" * 100_000, "nested deeper than 32 levels"
+    elif case == "deep999":  # under the parser's own recursion limit: the depth bound refuses it
+        raw, expected = b"[" * 999 + b"]" * 999, "nested deeper than 32 levels"
+    elif case == "digits":  # json.loads raises a ValueError for integers of over 4,300 digits
+        raw, expected = b'{"format": ' + b"1" * 5000 + b"}", "not valid JSON"
+    elif case == "no controller":  # before: verified "ok", then inspect and run crashed with a KeyError
+        del manifest["controller"]
+        expected = "controller: missing"
+    elif case == "no object name":
+        del manifest["object"]["name"]
+        expected = "object.name: missing"
+    elif case == "controller type":
+        manifest["controller"]["control_period_s"] = "10 ms"
+        expected = "controller.control_period_s: must be a finite number, got '10 ms'"
+    elif case == "unknown controller field":
+        manifest["controller"]["feed_sped_m_per_s"] = 0.01
+        expected = "controller.feed_sped_m_per_s: unknown field"
+    elif case == "gains":
+        manifest["gains"]["z"] = -1.0
+        expected = "gains.z: must be positive"
+    elif case == "schedule":
+        manifest["policy"] = {"kind": "schedule", "schedule": {"parameters": {}}}
+        expected = "policy.schedule.parameters.contact_lateral: missing"
+    elif case == "divide_by":
+        manifest["observation"]["divide_by"] = [1.0] * 11
+        expected = "observation.divide_by: must be a list of 12 items"
+    elif case == "files not hex":
+        manifest["files"]["policy.onnx"] = "[bold]x[/]"  # a refusal that quotes it is not rich markup either
+        expected = "files.policy.onnx: must be a sha256 (64 lower-case hex digits), got '[bold]x[/]'"
+    elif case == "object geometry":
+        manifest["object"]["clearance_mm"] = "tight"
+        expected = "manifest.json: object.clearance_mm: Input should be a valid number"
+    else:
+        manifest["environment"]["max_steps"] = 1.5
+        expected = "environment.max_steps: must be an integer, got 1.5"
+    bundle = manifest_bundle(tmp_path / "bad.zip", manifest, raw=raw)
+    for command in ("verify", "inspect", "run"):
+        said = _refused(_cli(monkeypatch, "artefact", command, str(bundle)))
+        assert expected in said, (command, said)
+
+
+@pytest.mark.parametrize("name", ["../../x", "/tmp/x", "refit_runtime/../../x", "..\\x", "C:/x", "a//b", "x\x1b[2J"])
+def test_a_path_like_member_name_is_refused(tmp_path, monkeypatch, name):
+    """Before: `../../x` and `/tmp/x`, listed in the manifest with their digests, verified "ok"."""
+    members = {"policy.onnx": b"policy", name: b"x"}
+    bundle = manifest_bundle(tmp_path / "names.zip", good_manifest(members), members)
+    said = _refused(_cli(monkeypatch, "artefact", "verify", str(bundle)))
+    assert f"member {name!r} refused: its name" in said, said
+    with pytest.raises(BundleError, match="refused: its name"):
+        read_verified(bundle)

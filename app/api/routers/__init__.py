@@ -18,7 +18,9 @@ _REASONS = {
     413: "The request body is over the size limit.",
     415: "The body is neither JSON nor multipart/form-data.",
     422: "A field is invalid; `errors` names each one with the reason.",
+    429: "This API key is at its quota (of jobs, or of open event streams); the Retry-After header says when to try again.",
     500: "An internal error; nothing was stored.",
+    503: "The service is full for now (the job queue, the event streams or the CAD workers); the Retry-After header says when to try again.",
 }
 
 
@@ -31,4 +33,7 @@ def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
         if code == 401:
             out[code]["headers"] = {"WWW-Authenticate": {"schema": {"type": "string"},
                                                          "description": 'ApiKey realm="refit", header="X-API-Key"'}}
+        if code in (429, 503):
+            out[code]["headers"] = {"Retry-After": {"schema": {"type": "integer", "minimum": 1},
+                                                    "description": "Seconds to wait before trying again."}}
     return out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
-from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -13,62 +13,53 @@ from fastapi.responses import FileResponse, JSONResponse
 from pydantic import ValidationError
 from safetensors import SafetensorError, safe_open
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.deps import IdempotencyDep, PageDep, PathId, QueryId, ReadKey, SessionDep, StoreDep
 from app.api.errors import ApiError, field_error
+from app.api.forms import form_body, form_schema
 from app.api.idempotency import Idempotency, body_hash
-from app.api.limits import loads_bounded
+from app.api.json_bounds import too_many_elements
+from app.api.limits import INLINE_CHECK_BYTES, loads_bounded
 from app.api.pagination import paginate
 from app.api.routers import API_PREFIX, responses
-from app.api.schemas import ControllerCreate, ControllerOut, Page
+from app.api.schemas import ControllerCreate, ControllerListItem, ControllerOut, Page
 from app.control.geometry import FieldError, field_errors_from_pydantic
 from app.registry.agent_layout import LayoutError, declared_errors, derive, read_header, reconcile
+from app.registry.finite_weights import scan_tensors
 from app.registry.models import Artefact, AssemblyObjectRow, Controller
 from app.registry.store import ArtefactCorrupted, ArtefactNotFound, ArtefactStore
 
 router = APIRouter(prefix=f"{API_PREFIX}/controllers", tags=["controllers"])
 SAFETENSORS = "application/vnd.safetensors"
+#: Elements of a controller's JSON body besides its metrics: object_id, name, gains and its six numbers.
+CONTROLLER_FIELDS_ROOM = 16
 AGENT_PARTS = ("actor", "critic")
 
-_MULTIPART_SCHEMA = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["object_id", "gains"],
-    "properties": {
-        "object_id": {"type": "integer", "minimum": 1},
-        "name": {"type": "string", "maxLength": 200},
-        "gains": {"type": "string", "description": 'JSON text: {"x": m/N, "y", "z", "alpha": rad/(N m), "beta", "gamma"}'},
-        "metrics": {"type": "string", "description": "JSON text of an object (optional)."},
-        "actor": {"type": "string", "format": "binary", "description": "Actor weights, safetensors."},
-        "critic": {"type": "string", "format": "binary", "description": "Critic weights, safetensors."},
-    },
-}
-_CREATE_BODY = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "application/json": {"schema": {"$ref": "#/components/schemas/ControllerCreate"}},
-            "multipart/form-data": {"schema": _MULTIPART_SCHEMA, "encoding": {"actor": {"contentType": "application/octet-stream"}, "critic": {"contentType": "application/octet-stream"}}},
-        },
-    }
-}
+#: The multipart form: ControllerCreate's fields (gains and metrics as JSON parts) and the agent's files, both
+#: or neither; each file's media type is safetensors, which is all the API stores.
+_MULTIPART_SCHEMA = {**form_schema(ControllerCreate, {"actor": "Actor weights, safetensors.", "critic": "Critic weights, safetensors."}),
+                     "dependentRequired": {"actor": ["critic"], "critic": ["actor"]}}
+_CREATE_BODY = form_body("#/components/schemas/ControllerCreate", _MULTIPART_SCHEMA,
+                         {part: {"contentType": SAFETENSORS} for part in AGENT_PARTS})
 
 
-def controller_out(row: Controller, artefacts: dict[str, int]) -> ControllerOut:
+def controller_out(row: Controller, artefacts: dict[str, int], item: type[ControllerOut] = ControllerOut,
+                   metrics: bool = True) -> ControllerOut:
+    """The controller as `item`; `metrics=False` leaves its metrics out (a list's `ControllerListItem`)."""
     agent = None
     if row.actor_digest and row.critic_digest:
         agent = {
             "actor": {"digest": row.actor_digest, "size_bytes": artefacts.get(row.actor_digest, 0)},
             "critic": {"digest": row.critic_digest, "size_bytes": artefacts.get(row.critic_digest, 0)},
         }
-    return ControllerOut.model_validate(
+    return item.model_validate(
         {
             "id": row.id, "object_id": row.object_id, "kind": row.kind, "name": row.name, "gains": row.gains,
-            "metrics": row.metrics, "agent": agent, "bundle_digest": row.bundle_digest,
+            "metrics": row.metrics if metrics else None, "agent": agent, "bundle_digest": row.bundle_digest,
             "parent_job_id": row.parent_job_id, "source_controller_ids": row.source_controller_ids,
             "created_at": row.created_at,
         }
@@ -127,24 +118,32 @@ def _network(spec: ControllerCreate, files: dict[str, UploadFile]) -> dict[str, 
     raise ApiError(422, "; ".join(str(e) for e in errors), errors)
 
 
-@dataclass
-class _Staged:
-    """Artefacts written by this request; removed again unless the request commits."""
+def _whole_finite_weights(files: dict[str, UploadFile]) -> None:
+    """422 naming each part whose tensors do not tile its file or hold a NaN or an infinity, before anything
+    is stored (read a chunk at a time: bounded memory; `_register` runs in the thread pool)."""
+    errors = []
+    for part in AGENT_PARTS:
+        scan = scan_tensors(files[part].file) if part in files else None
+        if scan is not None and scan.problem:
+            errors.append(FieldError(part, f"not a safetensors file ({scan.problem})"))
+        elif scan is not None and scan.nonfinite:
+            errors.append(FieldError(part, f"tensor {_short_names(scan.nonfinite)} holds NaN or infinite values; "
+                                           "weights must be finite"))
+    if errors:
+        raise ApiError(422, "; ".join(str(e) for e in errors), errors)
 
-    store: ArtefactStore
-    created: list[str] = field(default_factory=list)
-    digests: dict[str, tuple[str, int]] = field(default_factory=dict)
 
-    def discard_unreferenced(self, session: Session) -> None:
-        for digest in self.created:
-            if session.get(Artefact, digest) is None:
-                self.store.delete(digest)
+def _short_names(names: list[str]) -> str:
+    return ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
 
 
 async def _parse(request: Request) -> tuple[ControllerCreate, dict[str, UploadFile]]:
     ctype = request.headers.get("content-type", "").lower()
     errors: list[FieldError] = []
     files: dict[str, UploadFile] = {}
+    data: dict[str, Any] = {}
+    json_fields: dict[str, str] = {}
+    body: bytes | None = None
     if ctype.startswith("multipart/form-data"):
         try:
             form = await request.form(max_files=2, max_fields=8)
@@ -152,7 +151,6 @@ async def _parse(request: Request) -> tuple[ControllerCreate, dict[str, UploadFi
             if exc.status_code != 400:
                 raise
             raise field_error(422, "(body)", str(exc.detail)) from None
-        data: dict[str, Any] = {}
         for key, value in form.multi_items():
             if key in AGENT_PARTS:
                 if not isinstance(value, UploadFile):
@@ -160,33 +158,59 @@ async def _parse(request: Request) -> tuple[ControllerCreate, dict[str, UploadFi
                 else:
                     files[key] = value
             elif key in ("gains", "metrics"):
-                try:
-                    data[key] = loads_bounded(value) if isinstance(value, str) else None
-                except ValueError as exc:  # json.JSONDecodeError is a ValueError
-                    errors.append(FieldError(key, f"not valid JSON ({getattr(exc, 'msg', exc)})"))
+                if isinstance(value, str):
+                    json_fields[key] = value
+                else:
+                    data[key] = None
             elif key in ("object_id", "name"):
                 data[key] = value if isinstance(value, str) else None
             else:
                 errors.append(FieldError(key, "unknown field"))
     elif ctype.startswith("application/json"):
-        try:
-            data = await request.json()
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise field_error(422, "(body)", f"not valid JSON ({exc})") from None
-        if not isinstance(data, dict):
-            raise field_error(422, "(body)", "must be a JSON object")
+        body = await request.body()
     else:
         raise ApiError(415, "send application/json (gains only) or multipart/form-data (gains and an agent)")
-    try:
-        spec = ControllerCreate.model_validate(data)
-    except ValidationError as exc:
-        errors.extend(field_errors_from_pydantic(exc))
+    # Decoding and validating 1 MiB of JSON takes a second of CPU: a large input does it in the thread pool.
+    size = len(body) if body is not None else sum(len(t) for t in json_fields.values())
+    decode = partial(_decoded_spec, data, json_fields, body)
+    spec, more = await run_in_threadpool(decode) if size > INLINE_CHECK_BYTES else decode()
+    errors.extend(more)
     if len(files) == 1:
         missing = next(p for p in AGENT_PARTS if p not in files)
         errors.append(FieldError(missing, f"an agent needs both actor and critic; {missing} is missing"))
-    if errors:
+    if errors or spec is None:
         raise ApiError(422, "; ".join(str(e) for e in errors), errors)
     return spec, files
+
+
+def _decoded_spec(data: dict[str, Any], json_fields: dict[str, str], body: bytes | None
+                  ) -> tuple[ControllerCreate | None, list[FieldError]]:
+    """The request's `ControllerCreate` from a JSON body, or from form fields with JSON text in
+    `json_fields`, and the errors found. A JSON text that Python cannot decode (not JSON, too deep, an
+    integer of more digits than Python converts) is a 422 naming the field (or "(body)")."""
+    errors: list[FieldError] = []
+    if body is not None:
+        # the only field of a controller that may hold many elements is metrics (the others are closed)
+        if (reason := too_many_elements(body, room=CONTROLLER_FIELDS_ROOM)) is not None:
+            raise field_error(422, "metrics", reason)
+        try:
+            data = json.loads(body)
+        except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, int digit limit: all ValueErrors
+            raise field_error(422, "(body)", f"not valid JSON ({exc})") from None
+        if not isinstance(data, dict):
+            raise field_error(422, "(body)", "must be a JSON object")
+    for key, text in json_fields.items():
+        if (reason := too_many_elements(text)) is not None:
+            errors.append(FieldError(key, reason))
+            continue
+        try:
+            data[key] = loads_bounded(text)
+        except ValueError as exc:
+            errors.append(FieldError(key, f"not valid JSON ({getattr(exc, 'msg', exc)})"))
+    try:
+        return ControllerCreate.model_validate(data), errors
+    except ValidationError as exc:
+        return None, errors + field_errors_from_pydantic(exc)
 
 
 def _schedule(spec: ControllerCreate) -> dict[str, Any] | None:
@@ -222,54 +246,55 @@ def _schedule_search(spec: ControllerCreate) -> None:
 
 def _register(session: Session, store: ArtefactStore, idem: Idempotency, spec: ControllerCreate, files: dict[str, UploadFile]) -> JSONResponse:
     network = _network(spec, files)
+    _whole_finite_weights(files)
     schedule = _schedule(spec)
     _schedule_search(spec)
-    staged = _Staged(store)
+    # A request that fails after this point leaves the files it stored: another request may have stored the
+    # same bytes (the same name) and be about to commit a row that references them. What no row references
+    # is reclaimed by the store's garbage collection after a grace period (app/registry/gc.py).
+    stored: dict[str, tuple[str, int]] = {}  # part -> (digest, size)
     try:
         for part in AGENT_PARTS:
             if part in files:
                 put = store.put(files[part].file, validate=_check_safetensors(part))
-                if put.created:
-                    staged.created.append(put.digest)
-                staged.digests[part] = (put.digest, put.size_bytes)
-        payload = {**spec.model_dump(mode="json"), "agent": {p: d for p, (d, _) in staged.digests.items()}}
+                stored[part] = (put.digest, put.size_bytes)
+        payload = {**spec.model_dump(mode="json"), "agent": {p: d for p, (d, _) in stored.items()}}
         h = body_hash(payload)
         if (replayed := idem.replay(session, h)) is not None:
             return replayed
         if session.get(AssemblyObjectRow, spec.object_id) is None:
-            raise field_error(422, "object_id", f"no object with id {spec.object_id}")
-        for digest, size in staged.digests.values():
+            raise field_error(404, "object_id", f"no object with id {spec.object_id}")
+        for digest, size in stored.values():
             if session.get(Artefact, digest) is None:
                 session.add(Artefact(digest=digest, size_bytes=size, media_type=SAFETENSORS))
         row = Controller(
             object_id=spec.object_id, kind="source", name=spec.name, gains=spec.gains.model_dump(),
             metrics={**spec.metrics, **({"network": network} if network is not None else {}),
                      **({"schedule": schedule} if schedule is not None else {})},
-            actor_digest=staged.digests.get("actor", (None,))[0], critic_digest=staged.digests.get("critic", (None,))[0],
+            actor_digest=stored.get("actor", (None,))[0], critic_digest=stored.get("critic", (None,))[0],
             source_controller_ids=[],
         )
         session.add(row)
         session.flush()
-        body = controller_out(row, {d: s for d, s in staged.digests.values()}).model_dump(mode="json")
+        body = controller_out(row, {d: s for d, s in stored.values()}).model_dump(mode="json")
         idem.record(session, h, 201, body)
         if (replayed := idem.commit(session, h)) is not None:
-            staged.discard_unreferenced(session)
             return replayed
     except BaseException:
         session.rollback()
-        staged.discard_unreferenced(session)
         raise
     return JSONResponse(body, status_code=201, headers=idem.headers(body))
 
 
-@router.post("", status_code=201, response_model=ControllerOut, responses=responses(409, 415), openapi_extra=_CREATE_BODY)
+@router.post("", status_code=201, response_model=ControllerOut, responses=responses(404, 409, 415), openapi_extra=_CREATE_BODY)
 async def create_controller(request: Request, session: SessionDep, store: StoreDep, idem: IdempotencyDep) -> JSONResponse:
     """Register a source controller for a stored object.
 
     JSON (gains only) or multipart/form-data with `gains` as JSON text and the agent's `actor` and
     `critic` as safetensors files. Anything that is not safetensors is refused; the agent's network
     (`metrics.network`) is read from the files' headers and must be within the bounds of docs/api.md
-    and agree with a declared one; a request that fails stores neither a row nor a file.
+    and agree with a declared one, and every weight must be finite. A request refused before its files are
+    stored leaves nothing; one that fails later leaves no row, and its files to the store's garbage collection.
     """
     spec, files = await _parse(request)
     try:
@@ -279,22 +304,28 @@ async def create_controller(request: Request, session: SessionDep, store: StoreD
             await f.close()
 
 
-@router.get("", response_model=Page[ControllerOut], responses=responses())
+@router.get("", response_model=Page[ControllerListItem], responses=responses())
 def list_controllers(
     session: SessionDep,
     _: ReadKey,
     page: PageDep,
     object_id: QueryId = None,
     kind: Annotated[Literal["source", "reconfigured"] | None, Query()] = None,
-) -> Page[ControllerOut]:
+    include: Annotated[list[Literal["metrics"]] | None, Query(max_length=1, description=(
+        "metrics: carry each controller's free-form metrics (null otherwise; the detail route always has them)."))] = None,
+) -> Page[ControllerListItem]:
+    include = include or []
     stmt = select(Controller)
+    if "metrics" not in include:  # the metrics column is not even read: a page's memory stays small
+        stmt = stmt.options(defer(Controller.metrics))
     if object_id is not None:
         stmt = stmt.where(Controller.object_id == object_id)
     if kind is not None:
         stmt = stmt.where(Controller.kind == kind)
     rows, nxt = paginate(session, stmt, Controller.id, page.limit, page.cursor)
     sizes = _sizes(session, rows)
-    return Page[ControllerOut](items=[controller_out(r, sizes) for r in rows], next_cursor=nxt)
+    return Page[ControllerListItem](items=[controller_out(r, sizes, item=ControllerListItem, metrics="metrics" in include)
+                                           for r in rows], next_cursor=nxt)
 
 
 def _get(session: Session, controller_id: int) -> Controller:

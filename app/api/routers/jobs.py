@@ -3,7 +3,8 @@
 - `GET  /api/v1/reconfigurations/{id}/events`: server-sent events, one `job` event (the job as JSON,
   the same shape as `GET /reconfigurations/{id}`) whenever it changes, ending when it is finished
   (or with an `end` event when the key is revoked or expires, or `max_seconds` is reached);
-- `POST /api/v1/reconfigurations/{id}/cancel`: ask the job to stop at its next episode;
+- `POST /api/v1/reconfigurations/{id}/cancel`: ask the job to stop (a running stage stops within about a
+  second: at its next episode, generation or evaluation batch);
 - `POST /api/v1/controllers/{id}/train`: train a source controller's agent as a job;
 - `GET  /api/v1/controllers/{id}/artefact`: a reconfigured controller's deployable bundle;
 - `GET  /api/v1/jobs/{id}`: any job (reconfiguration or training).
@@ -22,20 +23,19 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import DispatcherDep, IdempotencyDep, PathId, ReadKey, SessionDep, StoreDep, WriteKey
+from app.api.deps import DispatcherDep, IdempotencyDep, PathId, ReadKey, SessionDep, SettingsDep, StoreDep, WriteKey
 from app.api.errors import ApiError
 from app.api.idempotency import body_hash
+from app.api.job_admission import admit_job
+from app.api.job_events import Subscription, hub_for
 from app.api.routers import API_PREFIX, responses
 from app.api.routers.controllers import _DOWNLOAD, artefact_response
 from app.api.routers.reconfigurations import dispatch_new_job, job_out
 from app.api.schemas import JobOut
 from app.pipeline.jobs import TERMINAL_STATES, request_cancel
-from app.registry.keys import check_key_id
 from app.registry.models import Controller, Job
 
 router = APIRouter(prefix=API_PREFIX, tags=["jobs"])
-#: how often the event stream looks at the job row (and at its key)
-POLL_S = 0.5
 #: the longest an event stream stays open; a client that follows a longer job reconnects
 MAX_STREAM_S = 3600
 
@@ -62,7 +62,8 @@ def get_job(job_id: PathId, session: SessionDep, _: ReadKey) -> JobOut:
 
 @router.post("/reconfigurations/{job_id}/cancel", response_model=JobOut, status_code=202, responses=responses(404, 409))
 def cancel_job(job_id: PathId, session: SessionDep, _: WriteKey) -> JobOut:
-    """Ask the job to stop at its next episode (queued jobs stop at once)."""
+    """Ask the job to stop: a queued job stops at once, a running one within about a second (its stage
+    looks at the request after every episode, generation and evaluation batch)."""
     if not request_cancel(session, job_id):
         job = _job(session, job_id)
         raise ApiError(409, f"job {job_id} is already {job.state}")
@@ -75,63 +76,72 @@ def _snapshot(request: Request, job_id: int) -> dict:
         return job_out(_job(s, job_id)).model_dump(mode="json")
 
 
-def _poll(request: Request, job_id: int, key_id: int) -> tuple[dict, str | None]:
-    """The job as JSON, and why the stream's key no longer admits it (None while it does): one session."""
-    with request.app.state.db.session() as s:
-        return job_out(_job(s, job_id)).model_dump(mode="json"), check_key_id(s, key_id)
-
-
-async def _first_snapshot(job_id: PathId, request: Request) -> dict:
-    return await run_in_threadpool(_snapshot, request, job_id)  # the 404 comes before the stream starts
+async def _stream_slot(job_id: PathId, request: Request, principal: ReadKey) -> AsyncIterator[tuple[Subscription, dict]]:
+    """A slot among the process's streams (429/503 when the key's or the process's are taken), then the
+    job's first snapshot (404 before the stream starts); the slot is given back when the stream ends."""
+    hub = hub_for(request.app, request.app.state.settings)
+    sub = hub.subscribe(job_id, principal.key_id)
+    try:
+        yield sub, await run_in_threadpool(_snapshot, request, job_id)
+    finally:
+        hub.unsubscribe(sub)
 
 
 def _end(reason: str) -> ServerSentEvent:
     return ServerSentEvent(event="end", raw_data=json.dumps({"reason": reason}))
 
 
-@router.get("/reconfigurations/{job_id}/events", responses=responses(404), response_class=EventSourceResponse)
+@router.get("/reconfigurations/{job_id}/events", responses=responses(404, 429, 503), response_class=EventSourceResponse)
 async def job_events(
     job_id: PathId,
-    request: Request,
-    principal: ReadKey,
-    first: Annotated[dict, Depends(_first_snapshot)],
+    stream: Annotated[tuple[Subscription, dict], Depends(_stream_slot)],
     max_seconds: Annotated[float, Query(
         gt=0, le=MAX_STREAM_S, description=f"Close the stream after this long (at most {MAX_STREAM_S} s: reconnect to go on)."
     )] = 600.0,
 ) -> AsyncIterator[ServerSentEvent]:
     """Server-sent events: a `job` event with the whole job whenever it changes, until it is finished.
 
-    No database session is held while the stream is open: each look at the job (every 0.5 s) takes a
-    connection for one query and gives it back, so open dashboards do not exhaust the pool. Each look
-    also checks the key again: once it is revoked or expired, an `end` event says so and the stream
-    closes (so does reaching `max_seconds`, with its own `end` event). FastAPI sends a keep-alive
-    comment while nothing changes.
+    The API's one event poller (app/api/job_events.py) looks at every open stream's job and key together,
+    every `REFIT_EVENT_POLL_S` (0.5 s): an open stream holds no database session and costs no query of
+    its own. Once its key is revoked or expired, an `end` event says so and the stream closes (so does
+    reaching `max_seconds`, with its own `end` event). FastAPI sends a keep-alive comment while nothing
+    changes. Each key may hold `REFIT_EVENT_STREAMS_PER_KEY` open streams (429 with Retry-After above),
+    the process `REFIT_EVENT_STREAMS_MAX` (503 with Retry-After above): the dashboard then polls the job.
     """
+    sub, data = stream
     loop = asyncio.get_running_loop()
     deadline = loop.time() + max_seconds
-    last, data = None, first
+    last = None
     while True:
         text = json.dumps(data, sort_keys=True)
         if text != last:
             last = text
             yield ServerSentEvent(event="job", id=data["updated_at"], raw_data=text, retry=2000)
-        if data["state"] in TERMINAL_STATES or await request.is_disconnected():
+        if data["state"] in TERMINAL_STATES:
             return
-        if loop.time() >= deadline:
+        remaining = deadline - loop.time()
+        if remaining <= 0:
             yield _end(f"max_seconds ({max_seconds:g} s) reached; reconnect to follow the job further")
             return
-        await asyncio.sleep(POLL_S)
-        data, refused = await run_in_threadpool(_poll, request, job_id, principal.key_id)
-        if refused is not None:
-            yield _end(refused)
+        try:
+            await asyncio.wait_for(sub.changed.wait(), remaining)
+        except TimeoutError:
+            continue
+        sub.changed.clear()
+        if sub.ended is not None:
+            yield _end(sub.ended)
             return
+        data = sub.snapshot or data
 
 
-@router.post("/controllers/{controller_id}/train", response_model=JobOut, status_code=202, responses=responses(404, 409, 422))
+@router.post("/controllers/{controller_id}/train", response_model=JobOut, status_code=202,
+             responses=responses(404, 409, 422, 429, 503))
 def train_controller(
-    controller_id: PathId, spec: TrainRequest, session: SessionDep, idem: IdempotencyDep, dispatcher: DispatcherDep
+    controller_id: PathId, spec: TrainRequest, session: SessionDep, idem: IdempotencyDep, dispatcher: DispatcherDep,
+    settings: SettingsDep,
 ) -> JSONResponse:
-    """Train (or retrain) a source controller's agent with DDPG as a job; 202 with the job."""
+    """Train (or retrain) a source controller's agent with DDPG as a job; 202 with the job. The job counts
+    against the key's quota and the queue's bound, as a reconfiguration does (429 / 503 with Retry-After)."""
     c = session.get(Controller, controller_id)
     if c is None:
         raise ApiError(404, f"no controller with id {controller_id}")
@@ -141,8 +151,9 @@ def train_controller(
     h = body_hash(payload)
     if (replayed := idem.replay(session, h)) is not None:
         return replayed
+    admit_job(session, settings, idem.api_key_id)
     job = Job(kind="train", state="queued", progress=0.0, target_object_id=c.object_id, params=payload,
-              idempotency_key=idem.key)
+              idempotency_key=idem.key, api_key_id=idem.api_key_id)
     session.add(job)
     session.flush()
     body = job_out(job).model_dump(mode="json")

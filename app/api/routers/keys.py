@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
@@ -44,7 +44,7 @@ def get_api_key(key_id: PathId, session: SessionDep, _: AdminKey) -> KeyOut:
 
 
 @router.delete("/{key_id}", status_code=204, responses=responses(404, 409))
-def revoke_api_key(key_id: PathId, session: SessionDep, _: AdminKey) -> Response:
+def revoke_api_key(key_id: PathId, session: SessionDep, _: AdminKey, request: Request) -> Response:
     """Revoke a key for good (the bootstrap key too: a restart does not bring it back).
 
     The last admin key that still works is not revoked (409): without one, no key could be made or
@@ -57,4 +57,5 @@ def revoke_api_key(key_id: PathId, session: SessionDep, _: AdminKey) -> Response
                             "(POST /api/v1/keys with scope admin) before revoking this one")
     row.revoked = True
     session.commit()
+    request.app.state.authenticate.forget(key_id)  # this process stops admitting it now (app/api/key_cache.py)
     return Response(status_code=204)

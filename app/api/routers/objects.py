@@ -19,12 +19,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.deps import IdempotencyDep, PageDep, PathId, ReadKey, SessionDep, WriteKey
 from app.api.errors import ApiError, field_error
+from app.api.forms import CadImportForm, form_body, form_schema
+from app.api.heavy import run_heavy, stored_assembly, stored_conflict
 from app.api.idempotency import Idempotency, body_hash
 from app.api.object_pages import objects_page
 from app.api.routers import API_PREFIX, responses
 from app.api.schemas import DbId, EtclOut, ObjectOut, Page
 from app.control.etcl import Gains, Reference, features, reconfigure
 from app.control.geometry import AssemblyObject, FieldError, GeometryError, field_errors_from_pydantic, parse_assembly_object
+from app.registry.db import sqlite_write_lock
 from app.registry.models import AssemblyObjectRow, Controller, Job
 
 router = APIRouter(prefix=f"{API_PREFIX}/objects", tags=["objects"])
@@ -60,32 +63,13 @@ def get_object_row(session: SessionDep, object_id: int) -> AssemblyObjectRow:
 
 
 #: The multipart form of POST /objects and /objects/preview: a CAD file and the import options.
-CAD_FIELDS = ("name", "clearance_mm", "depth_mm", "axis", "units")
-_CAD_SCHEMA = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["file"],
-    "properties": {
-        "file": {"type": "string", "format": "binary", "description": "STL, OBJ, PLY or DXF (STEP with the [step] extra); the name's suffix says which."},
-        "name": {"type": "string", "maxLength": 200, "description": "Default: the file's stem."},
-        "clearance_mm": {"type": "number", "description": "Radial clearance in mm (default 0.1)."},
-        "depth_mm": {"type": "number", "description": "Hole depth L in mm: required for DXF; overrides a mesh's length."},
-        "axis": {"type": "string", "description": "Insertion axis of a mesh: x, y, z, auto or 'ax,ay,az' (default: found)."},
-        "units": {"type": "string", "description": "mm (default), cm, m, um, in, ft; DXF: default from $INSUNITS."},
-    },
-}
+CAD_FIELDS = tuple(CadImportForm.model_fields)
+_CAD_SCHEMA = form_schema(CadImportForm, {
+    "file": "STL, OBJ, PLY or DXF (STEP with the [step] extra); the name's suffix says which."}, required_files=("file",))
 
 
 def _create_body(json_ref: str) -> dict[str, Any]:
-    return {
-        "requestBody": {
-            "required": True,
-            "content": {
-                "application/json": {"schema": {"$ref": json_ref}},
-                "multipart/form-data": {"schema": _CAD_SCHEMA, "encoding": {"file": {"contentType": "application/octet-stream"}}},
-            },
-        }
-    }
+    return form_body(json_ref, _CAD_SCHEMA, {"file": {"contentType": "application/octet-stream"}})
 
 
 async def _cad_import(request: Request) -> tuple[dict[str, Any], dict[str, Any], str]:
@@ -104,28 +88,25 @@ async def _cad_import(request: Request) -> tuple[dict[str, Any], dict[str, Any],
         raise field_error(422, "(body)", str(exc.detail)) from None
     errors: list[FieldError] = []
     upload: UploadFile | None = None
-    opts: dict[str, Any] = {}
+    texts: dict[str, str] = {}
     for key, value in form.multi_items():
         if key == "file":
             if isinstance(value, UploadFile):
                 upload = value
             else:
                 errors.append(FieldError("file", "must be a file (multipart part with a filename)"))
-        elif key in ("clearance_mm", "depth_mm"):
-            try:
-                number = float(value) if isinstance(value, str) else math.nan
-            except ValueError:
-                number = math.nan
-            if not math.isfinite(number):
-                errors.append(FieldError(key, f"not a finite number: {value!r}"))
-            opts[key] = number
         elif key in CAD_FIELDS:
             if not isinstance(value, str):
                 errors.append(FieldError(key, "must be text, not a file"))
             else:
-                opts[key] = value or None
+                texts[key] = value
         else:
             errors.append(FieldError(key, "unknown field"))
+    opts: dict[str, Any] = {}
+    try:  # the rules the OpenAPI form states (an empty name is refused, as in JSON)
+        opts = CadImportForm.model_validate(texts).model_dump(exclude_none=True)
+    except ValidationError as exc:
+        errors.extend(field_errors_from_pydantic(exc))
     if upload is None and not any(e.field == "file" for e in errors):
         errors.append(FieldError("file", "required: the CAD file"))
     if errors:
@@ -150,18 +131,35 @@ async def _parse_create(request: Request) -> tuple[AssemblyObject, dict[str, Any
         data, report, digest = await _cad_import(request)
         identity: dict[str, Any] = {"cad_file": digest, "report": report}
     elif not ctype or ctype.split(";")[0].strip().endswith("json"):  # as FastAPI reads a JSON body
-        try:
-            data = await request.json()
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise field_error(422, "(body)", f"not valid JSON ({exc})") from None
-        identity = {}
+        return await run_heavy(assembly_spec_from_json, await request.body()), {}
     else:
         raise ApiError(415, "send application/json (an assembly object) or multipart/form-data (a CAD file)")
+    return assembly_spec(data), identity
+
+
+def assembly_spec(data: Any) -> AssemblyObject:
+    """The assembly object's structure checked (pydantic); `GeometryError` naming each bad field."""
     try:
-        spec = AssemblyObject.model_validate(data)
+        return AssemblyObject.model_validate(data)
     except ValidationError as exc:
         raise GeometryError(field_errors_from_pydantic(exc)) from None
-    return spec, identity
+
+
+def assembly_spec_from_json(raw: bytes) -> AssemblyObject:
+    """`assembly_spec` of a JSON body: up to 1 MiB of it, so callers run it with `run_heavy`, off the loop."""
+    try:
+        data = json.loads(raw)
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, and an integer past Python's digit limit
+        raise field_error(422, "(body)", f"not valid JSON ({exc})") from None
+    return assembly_spec(data)
+
+
+def _features_of(spec: AssemblyObject) -> dict[str, Any]:
+    """The features of the object resolved; CPU-bound (up to `MAX_VERTICES`): run with `run_heavy`."""
+    feats = features(parse_assembly_object(spec))  # geometric checks; GeometryError -> 422
+    if bad := _non_finite(feats):
+        raise field_error(422, "section", f"the outline gives non-finite features ({bad}); it is outside the model's numeric range")
+    return feats
 
 
 @router.post("/preview", responses=responses(415), openapi_extra=_create_body("#/components/schemas/AssemblyObject-Input"))
@@ -169,8 +167,8 @@ async def preview_object(request: Request, _: ReadKey) -> JSONResponse:
     """What `POST /objects` would store, without storing it: the object, its features, and for a CAD
     file the import report (format, axis, extent, kind). The dashboard's form previews with it."""
     spec, identity = await _parse_create(request)
-    assembly = parse_assembly_object(spec)
-    return JSONResponse({"object": spec.model_dump(mode="json"), "features": features(assembly), "import": identity.get("report")})
+    feats = await run_heavy(_features_of, spec)
+    return JSONResponse({"object": spec.model_dump(mode="json"), "features": feats, "import": identity.get("report")})
 
 
 @router.post("", status_code=201, response_model=ObjectOut, responses=responses(409, 415), openapi_extra=_create_body("#/components/schemas/AssemblyObject-Input"))
@@ -183,18 +181,15 @@ async def create_object(request: Request, session: SessionDep, idem: Idempotency
     reads it. Bad geometry or a refused file gets 422 with the field path and the reason.
     """
     spec, identity = await _parse_create(request)
-    return await run_in_threadpool(_store, session, idem, spec, identity)
+    feats = await run_heavy(_features_of, spec)  # the CPU part on the heavy pool, the database part on the default one
+    return await run_in_threadpool(_store, session, idem, spec, identity, feats)
 
 
-def _store(session: Session, idem: Idempotency, spec: AssemblyObject, identity: dict[str, Any]) -> JSONResponse:
+def _store(session: Session, idem: Idempotency, spec: AssemblyObject, identity: dict[str, Any], feats: dict[str, Any]) -> JSONResponse:
     geometry = spec.model_dump(mode="json")
     h = body_hash({**geometry, **identity} if identity else geometry)
     if (replayed := idem.replay(session, h)) is not None:
         return replayed
-    assembly = parse_assembly_object(spec)  # geometric checks; GeometryError -> 422
-    feats = features(assembly)
-    if bad := _non_finite(feats):
-        raise field_error(422, "section", f"the outline gives non-finite features ({bad}); it is outside the model's numeric range")
     row = AssemblyObjectRow(name=spec.name, geometry=geometry, features=feats, cad_import=identity.get("report"))
     session.add(row)
     session.flush()
@@ -225,7 +220,12 @@ def get_object(object_id: PathId, session: SessionDep, _: ReadKey) -> JSONRespon
 @router.delete("/{object_id:int}", status_code=204, responses=responses(404, 409))
 def delete_object(object_id: PathId, session: SessionDep, _: WriteKey) -> Response:
     """Delete an object; 409 while a controller or an unfinished job uses it."""
-    row = get_object_row(session, object_id)
+    # Checked under a lock, so that no job or controller can take the object between the checks and the
+    # delete: SQLite's write lock; on PostgreSQL the row's, which a new row's foreign key check waits for.
+    sqlite_write_lock(session)
+    row = session.get(AssemblyObjectRow, object_id, with_for_update=True)
+    if row is None:
+        raise ApiError(404, f"no object with id {object_id}")
     if session.scalar(select(exists().where(Controller.object_id == object_id))):
         raise ApiError(409, f"object {object_id} is used by a controller; delete is refused")
     if session.scalar(select(exists().where(Job.target_object_id == object_id, Job.state.in_(("queued", "running"))))):
@@ -239,27 +239,53 @@ def delete_object(object_id: PathId, session: SessionDep, _: WriteKey) -> Respon
     return Response(status_code=204)
 
 
-@router.get("/{object_id}/etcl", response_model=EtclOut, responses=responses(404))
-def etcl_gains(
+@router.get("/{object_id}/etcl", response_model=EtclOut, responses=responses(404, 409))
+async def etcl_gains(
     object_id: PathId,
     session: SessionDep,
     _: ReadKey,
     reference: Annotated[list[DbId], Query(min_length=1, max_length=16, description=(
-        "Reference controller id (repeatable). The schema cannot say which ids exist: an id with no "
-        "controller is a 422 naming `reference`."))],
+        "Reference controller id (repeatable); an id with no controller is a 404 naming `reference`."))],
     law: Annotated[Literal["theorem", "paper"], Query(description="theorem (eq. 13) or paper (eq. 14).")] = "theorem",
 ) -> EtclOut:
-    """ETCL gains for this object, predicted from each reference controller's object and gains."""
-    target = parse_assembly_object(get_object_row(session, object_id).geometry)
-    refs, ids = [], []
+    """ETCL gains for this object, predicted from each reference controller's object and gains.
+
+    409 naming the field where the stored objects cannot give finite gains: a friction of 0 with
+    law=theorem (no z plant gain to scale K_z by), or numbers stored before today's bounds."""
+    target, sources = await run_in_threadpool(_etcl_rows, session, object_id, reference)
+    return await run_heavy(_etcl_answer, object_id, target, sources, law)
+
+
+def _etcl_rows(session: Session, object_id: int, reference: list[int]) -> tuple[AssemblyObjectRow, list[tuple[Controller, AssemblyObjectRow]]]:
+    target = get_object_row(session, object_id)
+    sources = []
     for cid in reference:
         ctrl = session.get(Controller, cid)
         if ctrl is None:
-            raise field_error(422, "reference", f"no controller with id {cid}")
+            raise field_error(404, "reference", f"no controller with id {cid}")
         obj = session.get(AssemblyObjectRow, ctrl.object_id)
         assert obj is not None  # the foreign key keeps it
-        refs.append(Reference(assembly=parse_assembly_object(obj.geometry), gains=Gains.from_dict(ctrl.gains)))
-        ids.append((ctrl.id, obj.id))
-    result = reconfigure(target, refs, law).as_dict()
-    per_ref = [{"controller_id": c, "object_id": o, **p} for (c, o), p in zip(ids, result["per_reference"])]
+        sources.append((ctrl, obj))
+    return target, sources
+
+
+def _etcl_answer(object_id: int, target_row: AssemblyObjectRow, sources: list[tuple[Controller, AssemblyObjectRow]], law: str) -> EtclOut:
+    """The ETCL answer; CPU-bound (resolution, shape scales): run with `run_heavy`.
+
+    Stored numbers that would make ETCL divide by zero or overflow (a friction of 0 for the theorem law,
+    gains or moduli stored before their bounds) are a 409 naming the field, never an inf or a 500: the
+    request is valid, the stored objects cannot answer it."""
+    target = stored_assembly(target_row)
+    refs = []
+    for i, (ctrl, obj) in enumerate(sources):
+        try:
+            gains = Gains.from_dict(ctrl.gains)
+        except ValueError as exc:
+            raise field_error(409, f"reference.{i}", f"controller {ctrl.id}'s stored gains: {exc}") from None
+        refs.append(Reference(assembly=stored_assembly(obj, f"reference.{i}."), gains=gains))
+    try:
+        result = reconfigure(target, refs, law, reference_field="reference").as_dict()  # type: ignore[arg-type]
+    except GeometryError as exc:
+        raise stored_conflict(exc, "", "the stored objects cannot give ETCL gains") from None
+    per_ref = [{"controller_id": c.id, "object_id": o.id, **p} for (c, o), p in zip(sources, result["per_reference"])]
     return EtclOut(object_id=object_id, law=law, gains=result["gains"], per_reference=per_ref, spread=result["spread"])

@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import logging
-from typing import Annotated, Literal
+import math
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
-from app.api.deps import DispatcherDep, IdempotencyDep, PageDep, PathId, QueryId, ReadKey, SessionDep
+from app.api.deps import DispatcherDep, IdempotencyDep, PageDep, PathId, QueryId, ReadKey, SessionDep, SettingsDep
 from app.api.errors import ApiError, field_error
 from app.api.idempotency import body_hash
+from app.api.job_admission import admit_job
 from app.api.pagination import paginate
 from app.api.routers import API_PREFIX, responses
-from app.api.schemas import JobOut, Page, ReconfigurationCreate
+from app.api.schemas import MAX_GAIN, MAX_SOURCES, MIN_GAIN, JobOut, Page, ReconfigurationCreate
+from app.control.etcl import Gains
+from app.control.fpm import COMPONENTS
 from app.registry.models import AssemblyObjectRow, Controller, Job
 
 router = APIRouter(prefix=f"{API_PREFIX}/reconfigurations", tags=["reconfigurations"])
@@ -25,31 +30,95 @@ def job_out(job: Job) -> JobOut:
     return JobOut.model_validate(job, from_attributes=True)
 
 
-@router.post("", status_code=202, response_model=JobOut, responses=responses(409))
+def etcl_distance(source_features: dict[str, Any], gains: dict[str, Any], target_features: dict[str, Any]) -> float | None:
+    """How far ETCL extrapolates from this source to the target: the sum over x, y, z, alpha, beta of
+    |log(plant gain of the source's object / the target's)|, from the objects' stored features (no
+    geometry is resolved). None when the source cannot serve as a reference for this target: its stored
+    gains are outside what POST /controllers admits ([MIN_GAIN, MAX_GAIN]: a row stored before that
+    bound), or its ETCL constant K * g_source or prediction K * g_source / g_target is not a positive
+    finite number (a gain of 1e308 overflows them, and one such source failed every job that took it)."""
+    try:
+        k = Gains.from_dict(gains).as_dict()
+        if not all(MIN_GAIN <= v <= MAX_GAIN for v in k.values()):
+            return None
+        g_src, g_tgt = source_features["plant_gain"], target_features["plant_gain"]
+        distance = 0.0
+        for c in COMPONENTS:
+            ratio = float(g_src[c]) / float(g_tgt[c])
+            constant, prediction = k[c] * float(g_src[c]), k[c] * ratio
+            if not all(math.isfinite(v) and v > 0 for v in (ratio, constant, prediction)):
+                return None
+            distance += abs(math.log(ratio))
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, OverflowError):
+        return None
+    return distance
+
+
+def _source_rows(session: Session, *conditions: Any) -> list[tuple[int, str, dict, dict]]:
+    """(id, kind, gains, object features) of the controllers that meet `conditions`; no metrics read."""
+    return list(session.execute(
+        select(Controller.id, Controller.kind, Controller.gains, AssemblyObjectRow.features)
+        .join(AssemblyObjectRow, AssemblyObjectRow.id == Controller.object_id).where(*conditions)).all())
+
+
+def default_sources(session: Session, target_features: dict[str, Any]) -> list[int]:
+    """The registry's source controllers nearest the target by `etcl_distance`, at most MAX_SOURCES, in id
+    order; those that cannot serve as a reference for it are left out."""
+    near = []
+    for cid, _, gains, features in _source_rows(session, Controller.kind == "source"):
+        distance = etcl_distance(features, gains, target_features)
+        if distance is not None:
+            near.append((distance, cid))
+    if not near:
+        raise field_error(409, "source_controller_ids", "no source controller registered can serve as a reference "
+                          f"for this target (none, or none with gains within [{MIN_GAIN:g}, {MAX_GAIN:g}] that give a "
+                          "finite ETCL prediction)")
+    return sorted(cid for _, cid in sorted(near)[:MAX_SOURCES])
+
+
+def named_sources(session: Session, ids: list[int], target_features: dict[str, Any]) -> list[int]:
+    """The sources the request names, each checked: it exists, is a source, and can serve as a reference."""
+    sources = list(dict.fromkeys(ids))
+    found = {cid: (kind, gains, features) for cid, kind, gains, features in
+             _source_rows(session, Controller.id.in_(sources))}
+    for cid in sources:
+        field = f"source_controller_ids.{ids.index(cid)}"
+        if cid not in found:
+            raise field_error(404, field, f"no controller with id {cid}")
+        kind, gains, features = found[cid]
+        if kind != "source":
+            raise field_error(409, field, f"controller {cid} is {kind}, not a source")
+        if etcl_distance(features, gains, target_features) is None:
+            raise field_error(409, field, f"controller {cid} cannot serve as a reference for this target: its stored "
+                              f"gains are outside [{MIN_GAIN:g}, {MAX_GAIN:g}] or give no finite ETCL prediction")
+    return sources
+
+
+@router.post("", status_code=202, response_model=JobOut, responses=responses(404, 409, 429, 503))
 def create_reconfiguration(
-    spec: ReconfigurationCreate, session: SessionDep, idem: IdempotencyDep, dispatcher: DispatcherDep
+    spec: ReconfigurationCreate, session: SessionDep, idem: IdempotencyDep, dispatcher: DispatcherDep,
+    settings: SettingsDep,
 ) -> JSONResponse:
-    """Queue a reconfiguration of the target object from source controllers (202, state `queued`)."""
+    """Queue a reconfiguration of the target object from source controllers (202, state `queued`).
+
+    Each API key may have `REFIT_JOB_QUOTA_PER_KEY` queued or running jobs (429 with Retry-After
+    above), and the queue holds at most `REFIT_JOB_QUEUE_MAX` jobs (503 with Retry-After above).
+    An id that names nothing (`target_object_id`, `source_controller_ids.N`) is a 404 naming the field; a
+    named controller that is not a usable source, or no usable source at all, a 409 naming it."""
     h = body_hash(spec.model_dump(mode="json"))
     if (replayed := idem.replay(session, h)) is not None:
         return replayed
-    if session.get(AssemblyObjectRow, spec.target_object_id) is None:
-        raise field_error(422, "target_object_id", f"no object with id {spec.target_object_id}")
+    target = session.get(AssemblyObjectRow, spec.target_object_id)
+    if target is None:
+        raise field_error(404, "target_object_id", f"no object with id {spec.target_object_id}")
     if spec.source_controller_ids is None:
-        sources = list(session.scalars(select(Controller.id).where(Controller.kind == "source").order_by(Controller.id)))
-        if not sources:
-            raise field_error(422, "source_controller_ids", "no source controllers are registered")
+        sources = default_sources(session, target.features)
     else:
-        sources = list(dict.fromkeys(spec.source_controller_ids))
-        found = {c.id: c for c in session.scalars(select(Controller).where(Controller.id.in_(sources)))}
-        for i, cid in enumerate(sources):
-            if cid not in found:
-                raise field_error(422, f"source_controller_ids.{i}", f"no controller with id {cid}")
-            if found[cid].kind != "source":
-                raise field_error(422, f"source_controller_ids.{i}", f"controller {cid} is {found[cid].kind}, not a source")
+        sources = named_sources(session, spec.source_controller_ids, target.features)
     params = {**spec.model_dump(mode="json"), "source_controller_ids": sources}
+    admit_job(session, settings, idem.api_key_id)
     job = Job(kind="reconfigure", state="queued", stage=None, progress=0.0, target_object_id=spec.target_object_id,
-              params=params, idempotency_key=idem.key)
+              params=params, idempotency_key=idem.key, api_key_id=idem.api_key_id)
     session.add(job)
     session.flush()
     body = job_out(job).model_dump(mode="json")
