@@ -280,7 +280,7 @@ def serve() -> None:
     console.print(f"dashboard: http://127.0.0.1:{SERVE_PORT}/   API key: {API_KEY}   (Ctrl-C stops it)", highlight=False)
     sys.stdout.flush()
     os.chdir(ROOT)
-    # become `refit serve` (exec, not a child): Ctrl-C and SIGTERM reach the server and its worker directly
+    # become `refit serve` (exec, not a child): Ctrl-C and SIGTERM reach the server, which stops its worker
     os.execve(sys.executable, [sys.executable, "-m", "app.cli", "serve", "--port", str(SERVE_PORT)], demo_env())
 
 

@@ -136,30 +136,29 @@ class Load:
         return httpx.Client(base_url=self.server.base_url, headers={"X-API-Key": self.keys[scope]}, timeout=timeout)
 
     def circles(self) -> None:
-        t, body = self.tallies.setdefault("circles", Tally()), {**cuboid("circles"), "section": circles(4096)}
+        t = self.tallies.setdefault("circles", Tally())
+        body = json.dumps({**cuboid("circles"), "section": circles(4096)}).encode()  # encoded once: the load is the server's
         with self._client("read") as c:
             for _ in range(1000):
                 if self.stop.is_set():
                     break
-                _timed(t, lambda: c.post("/api/v1/objects/preview", json=body))
+                _timed(t, lambda: c.post("/api/v1/objects/preview", content=body, headers={"content-type": "application/json"}))
                 self.stop.wait(0.2)
 
     def svg(self) -> None:
         t = self.tallies.setdefault("svg", Tally())
-        for _ in range(100):
-            if self.stop.is_set():
-                break
-            threads = []
-            for _ in range(48):
-                def read() -> None:
-                    with self._client("read") as c:
-                        _timed(t, lambda: c.get(f"/ui/objects/{self.heavy_id}/section.svg", headers={"Accept": "image/svg+xml"}))
-                threads.append(threading.Thread(target=read))
-            for th in threads:
-                th.start()
-            for th in threads:
-                th.join(60)
-            self.stop.wait(1.0)
+        path = f"/ui/objects/{self.heavy_id}/section.svg"
+        with httpx.Client(base_url=self.server.base_url, headers={"X-API-Key": self.keys["read"], "Accept": "image/svg+xml"},
+                          timeout=30, limits=httpx.Limits(max_connections=48)) as c:  # one client, 48 connections
+            for _ in range(100):
+                if self.stop.is_set():
+                    break
+                threads = [threading.Thread(target=lambda: _timed(t, lambda: c.get(path))) for _ in range(48)]
+                for th in threads:
+                    th.start()
+                for th in threads:
+                    th.join(60)
+                self.stop.wait(1.0)
 
     def metrics(self) -> None:
         t = self.tallies.setdefault("metrics", Tally())

@@ -248,7 +248,9 @@ def test_open_streams_cost_two_queries_a_round_in_all_while_nothing_changes(tmp_
             hub.unsubscribe(sub)
         return hub, [idle, [sub.snapshot for sub in subs if sub.job_id == job_ids[0]]]
 
-    hub, (idle, seen) = asyncio.run(follow())
+    # a loop of its own in a thread: a browser test's Playwright may have left one running in this worker's main thread
+    with ThreadPoolExecutor(1) as pool:
+        hub, (idle, seen) = pool.submit(asyncio.run, follow()).result(60)
     rounds, queries, woken = idle
     assert rounds >= 3 and queries <= 2 * (rounds + 1) and woken == []
     assert seen == [{"id": job_ids[0], "state": "cancelled"}] * 10
