@@ -204,7 +204,8 @@ def main(args: Args | None = None) -> dict:
             print(f"{backend:<11}{label:<24}{r['p50_ms']:>9.2f}{r['p95_ms']:>9.2f}{r['throughput_rps']:>9.0f}{r['ratio_to_health_p50']:>10.2f}"
                   f"{r['server_cpu_ms_per_request']:>8.2f}{r['cpu_ratio_to_health']:>10.2f}{r['errors']:>8}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "page_serialisation": ser, "results": results}, indent=2))
+    args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items() if k != "tree"},
+                                   "tree": "this checkout" if args.tree is None else f"another checkout ({args.tree.name})", "page_serialisation": ser, "results": results}, indent=2))
     plot(results, args.out.with_suffix(".png"))
     print(f"written {args.out} and {args.out.with_suffix('.png')}")
     return results

@@ -252,7 +252,7 @@ class Load:
                 continue
             rounds += figures.rounds
             lost += figures.lost
-            t.statuses.update({"201": figures.committed, "422": figures.refused, **{str(s): 1 for s in figures.other_answers}})
+            t.statuses.update({"201": figures.committed, "refused": figures.refused, **{str(s): 1 for s in figures.other_answers}})
         t.notes.update({"rounds": rounds, "lost_agent_files": lost})
 
     def idle(self) -> None:
@@ -293,12 +293,19 @@ def _start(workdir: Path) -> tuple[ApiServer, dict[str, str], int]:
     return server, keys, obj["id"]
 
 
-def _downloads_all(server: ApiServer, key: str) -> tuple[int, int]:
-    """(agent files referenced, those that did not download) over every stored controller."""
+def _downloads_all(server: ApiServer, key: str) -> tuple[int, int | None]:
+    """(agent files referenced, those that did not download) over every stored controller; None lost when
+    the server could not even list them."""
     files, lost, cursor = 0, 0, None
     with httpx.Client(base_url=server.base_url, headers={"X-API-Key": key}, timeout=60) as c:
         for _ in range(1000):
-            page = c.get("/api/v1/controllers", params={"limit": 200, **({"cursor": cursor} if cursor else {})}).json()
+            try:
+                r = c.get("/api/v1/controllers", params={"limit": 200, **({"cursor": cursor} if cursor else {})})
+            except httpx.HTTPError:
+                return files, None
+            if r.status_code != 200:
+                return files, None
+            page = r.json()
             for row in page["items"]:
                 if row.get("agent"):
                     for part in ("actor", "critic"):
@@ -359,7 +366,7 @@ def main(args: Args | None = None) -> dict:
         print(f"  {name:<9} {tally}")
     print(f"/health worst {figures['health_worst_ms']:.0f} ms over {figures['health_probes']} probes "
           f"({figures['health_failures']} failed); API peak {figures['api_rss_peak_mb']:.0f} MB; 500s {figures['answers_500']}; "
-          f"agent files lost {figures['agent_files_lost']}/{figures['agent_files']}; meets the issue: {figures['meets_issue']}")
+          f"agent files lost {'(could not list)' if figures['agent_files_lost'] is None else figures['agent_files_lost']}/{figures['agent_files']}; meets the issue: {figures['meets_issue']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     checkout = "before (REFIT_BENCH_CHECKOUT)" if os.environ.get("REFIT_BENCH_CHECKOUT") else "this checkout"
     args.out.write_text(json.dumps({"command": "python -m benchmarks hostile_load", "code": checkout, "cpus": os.cpu_count(),

@@ -13,7 +13,8 @@ One zip file:
 - `ros2_controllers.yaml`: the gains as a ros2_control admittance-style parameter file with bounds.
 - `README.md`: what the controller is for and how to run it.
 - `refit_runtime/`: the runtime (this package's app/artefact/runtime.py, app/artefact/manifest.py (the
-  manifest's schema), app/control/controller.py and app/control/schedule.py, numpy and onnxruntime only), importable from the zip itself: the bundle runs
+  manifest's schema), app/control/controller.py, app/control/schedule.py and app/control/supervisor.py (step
+  17's tare and safety supervisor), numpy and onnxruntime only), importable from the zip itself: the bundle runs
   without the service and without this package installed.
 - `manifest.sha256`: the sha256 of manifest.json's bytes (the manifest covers the rest).
 
@@ -102,6 +103,7 @@ def export_onnx(graph: PolicyGraph) -> bytes:
 RUNTIME_PACKAGE = "refit_runtime"
 #: the runtime's modules: where each lives in this package (its imports of each other become relative)
 _RUNTIME_MODULES = {"controller.py": "control/controller.py", "schedule.py": "control/schedule.py",
+                    "supervisor.py": "control/supervisor.py",
                     "manifest.py": "artefact/manifest.py", "runtime.py": "artefact/runtime.py"}
 _RUNTIME_INIT = '''"""The Refit controller runtime, shipped inside the bundle (numpy and onnxruntime only).
 
@@ -199,6 +201,7 @@ def _readme(manifest: dict) -> str:
         "- wrench: wrist sensor [F, M] in the sensor frame (N, N m), as the sensor reads it",
         "- returns the TCP increment for this period (same frame and units), saturated per axis",
         "",
+        *_safety_readme(manifest),
         "## The policy",
         f"`policy.onnx`: input `{ONNX_INPUT}` float32 (N, 12) = {', '.join(OBS_LAYOUT)} (raw, SI units;",
         f"normalisation and clipping are inside the graph); output `{ONNX_OUTPUT}` float32 (N, 6) = revision",
@@ -212,6 +215,38 @@ def _readme(manifest: dict) -> str:
         "Every file's sha256 is in manifest.json; `refit artefact verify` checks them.",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _safety_readme(manifest: dict) -> list[str]:
+    """The README's lines on the tare and the supervisor (step 17), only where the manifest has them."""
+    lines: list[str] = []
+    tare = manifest.get("tare")
+    if tare and tare.get("enabled", True):
+        n = int(tare.get("samples", 10))
+        period = manifest["controller"]["control_period_s"]
+        lines += [
+            "## Taring (what the caller must guarantee)",
+            f"At the start of every insertion (after `ctrl.reset()`) the first {n} calls of `ctrl.step` "
+            f"({n * period * 1e3:.0f} ms) tare the wrist sensor: they return zero increments and average the "
+            "readings into the sensor's bias, which is subtracted from every later reading. **The caller must "
+            f"guarantee that for those {n} periods the robot is still and the peg is in free space, touching "
+            "nothing** (start above the part); `ctrl.taring` is true while the tare runs, and "
+            "`ctrl.report()['tare_offset']` gives the bias removed.",
+            "",
+        ]
+    sup = manifest.get("supervisor")
+    if sup and sup.get("enabled", True):
+        lines += [
+            "## Safety supervisor",
+            "Between the policy and the compliance law a supervisor may only lower the gains (never above the "
+            "policy's, never below the floor scales of `manifest.json` `supervisor.floor_scales`): on chatter "
+            f"(mode `{sup.get('mode', 'chatter')}`) or a filtered contact force above "
+            f"{sup.get('force_ceiling_n', 10.0):g} N it holds the floor for the rest of the insertion. "
+            "`ctrl.report()['supervisor']['events']` says when (control period, time) and why; "
+            "`Controller.load(path, supervisor=False)` switches it off for comparison.",
+            "",
+        ]
+    return lines
 
 
 def shipped_evaluation(evaluation: dict) -> dict:
@@ -269,6 +304,7 @@ def build_bundle(
     observation_scale: ObservationScale | None = None,
     env_config: dict | None = None,
     constant: dict | None = None,
+    safety: dict | None = None,
 ) -> dict:
     """Write the bundle for a saved agent; returns its manifest.
 
@@ -279,7 +315,9 @@ def build_bundle(
     those gains, and a policy whose action is zero (the actor's output layer zeroed, so tanh(0) = 0
     exactly), said in the manifest's `policy.kind`. `schedule` (a `GainSchedule` dict) packages a gain
     schedule: the ETCL gains of `record` and the schedule as the graph. Without an agent (`agent_dir`
-    None: a schedule search alone) `record` gives the object and gains.
+    None: a schedule search alone) `record` gives the object and gains. `safety` (step 17, a
+    `SafetyConfig` dict: {"supervisor": {...}, "tare": {...}}) adds the manifest's `supervisor` / `tare`
+    blocks, which the runtime then runs; without it the bundle is as before.
     """
     from app.control.schedule import GainSchedule, schedule_actor
 
@@ -353,6 +391,10 @@ def build_bundle(
         "evaluation": evaluation if evaluation is not None else record.get("evaluation", {}),
         "libraries": _versions(),
     }
+    if safety:
+        from app.control.supervisor import SafetyConfig
+
+        manifest.update(SafetyConfig.from_dict(safety).to_dict())  # checked, and in its canonical form
     files["README.md"] = _readme(manifest).encode()
     manifest["files"] = {name: sha256(data) for name, data in sorted(files.items())}
     files[MANIFEST] = json.dumps(manifest, indent=2, sort_keys=True).encode()

@@ -21,6 +21,7 @@ from typing import Any
 
 from app.control.controller import DIMENSIONS, ControllerConfig
 from app.control.schedule import GainSchedule, ScheduleError
+from app.control.supervisor import SupervisorConfig, SupervisorError, TareConfig
 
 FORMAT = "refit-controller-bundle"
 FORMAT_VERSION = 1
@@ -226,6 +227,19 @@ def _policy_values(v: dict, where: str) -> None:
         raise ManifestError(_join(where, "schedule"), str(exc)) from None
 
 
+def _safety_block(cls: type) -> Check:
+    """Step 17's `supervisor` / `tare` block: built with the class's `from_dict`, whose refusals name the
+    field (`supervisor.chatter_threshold_n: must be positive`). Absent in older bundles: nothing to check."""
+    def check(v: Any, where: str) -> None:
+        try:
+            cls.from_dict(v)
+        except SupervisorError as exc:
+            raise ManifestError(exc.field, exc.reason) from None
+        except (TypeError, ValueError) as exc:
+            raise ManifestError(where, str(exc)) from None
+    return check
+
+
 def _files_values(v: dict, where: str) -> None:
     if POLICY_ONNX not in v:
         raise ManifestError(_join(where, POLICY_ONNX), "missing (the runtime loads it)")
@@ -241,6 +255,8 @@ _SCHEMA: Check = _object(
         "policy": _object({"kind": _one_of(*POLICY_KINDS)}, required=("kind",), then=_policy_values),
         "environment": _object(),
         "lineage": _object(),
+        "supervisor": _safety_block(SupervisorConfig),
+        "tare": _safety_block(TareConfig),
         "evaluation": _optional(_object({
             "success_rate": _number(), "mean_force_n": _number(), "peak_force_n": _number(),
             "mean_return": _number(), "starts": _optional(_number(at_least=0)),

@@ -4,6 +4,15 @@
     ctrl = Controller.load("controller.zip")        # verifies every digest and the format version
     ctrl.reset()
     dr = ctrl.step(pose, wrench)                    # TCP increment for one control period
+    ctrl.report()                                   # step 17: what the tare and the supervisor did
+
+A manifest with a `tare` block makes the first `tare.samples` steps of an insertion the tare: the robot
+must be still in free space, `step` returns zero increments and averages the readings (the sensor's bias,
+subtracted from every later reading). A `supervisor` block runs the safety supervisor between the policy
+and the compliance law (app/control/supervisor.py: it only lowers gains), and a schedule policy is then
+evaluated with `GainSchedule` on the normalised observation, the service's own code, so that the
+increments are the service's evaluation's to the bit (the ONNX graph is still checked against it at
+load). Bundles without these blocks run as before.
 
 `step` is the whole MHCC step of app/control/controller.py (depth estimate, DO, adaptive compliance
 law with the policy's revision factors, DS, feed, saturation); the ONNX policy maps the raw
@@ -19,7 +28,7 @@ import hashlib
 import io
 import struct
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -29,7 +38,8 @@ import onnxruntime as ort
 from app.artefact.manifest import (  # noqa: F401 - FORMAT, FORMAT_VERSION and POLICY_ONNX are read from here too
     FORMAT, FORMAT_VERSION, MAX_MANIFEST_BYTES, POLICY_ONNX, ManifestError, member_name_problem, parse,
 )
-from app.control.controller import ControllerConfig, MHCCController, decouple
+from app.control.controller import ControllerConfig, MHCCController, ObservationScale, decouple, observe
+from app.control.supervisor import SafetyConfig, SafetyLayer, SupervisorError, supervised_step
 
 MANIFEST = "manifest.json"
 #: sha256 (hex) of manifest.json's exact bytes: the manifest lists every other file's digest, and this
@@ -200,9 +210,17 @@ class Controller:
     manifest: dict[str, Any]
     session: ort.InferenceSession
     mhcc: MHCCController
+    #: step 17: the tare and the supervisor of the manifest's `tare` / `supervisor` blocks (None: neither)
+    safety: SafetyLayer | None = None
+    #: a schedule policy evaluated in numpy (with a safety block), else None (the ONNX graph)
+    schedule: Any = None
+    _obs_scale: Any = field(default=None, repr=False)
+    _steps: int = field(default=0, repr=False)
 
     @classmethod
-    def load(cls, path: str | Path) -> "Controller":
+    def load(cls, path: str | Path, supervisor: bool = True) -> "Controller":
+        """Load and verify a bundle; `supervisor=False` switches its supervisor off (for comparison:
+        `refit artefact run --no-supervisor`), the tare stays."""
         manifest, files = read_verified(path)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = 1  # one small MLP per control period: threads only add latency
@@ -216,6 +234,17 @@ class Controller:
         ctrl = cls(manifest=manifest, session=session, mhcc=MHCCController(gains, cfg))
         if (manifest.get("policy") or {}).get("kind") == "schedule":
             ctrl._check_schedule(path)
+        try:
+            safety = SafetyConfig.from_dict({k: manifest[k] for k in ("supervisor", "tare") if k in manifest})
+        except SupervisorError as exc:
+            raise BundleError(f"{path}: manifest {exc}") from None
+        if safety.active:
+            ctrl.safety = SafetyLayer(cfg, safety, supervisor_enabled=supervisor)
+            if (manifest.get("policy") or {}).get("kind") == "schedule":
+                from app.control.schedule import GainSchedule
+
+                ctrl.schedule = GainSchedule.from_dict(manifest["policy"]["schedule"])
+                ctrl._obs_scale = ObservationScale.from_dict(manifest["observation_scale"])
         return ctrl
 
     def _check_schedule(self, path: Any) -> None:
@@ -242,8 +271,24 @@ class Controller:
         return self.mhcc.config
 
     def reset(self) -> None:
-        """Forget the previous step and the wrench filter's state: call it before each insertion."""
+        """Forget the previous step, the wrench filter's state, the tare and the supervisor's history:
+        call it before each insertion."""
         self.mhcc.reset()
+        self._steps = 0
+        if self.safety is not None:
+            self.safety.reset()
+
+    @property
+    def taring(self) -> bool:
+        """Whether the next `step` is one of the tare's (the robot must be still in free space)."""
+        return self.safety is not None and self.safety.taring
+
+    def report(self) -> dict:
+        """What the runtime did in this insertion: control steps, the tare's offset and the supervisor's
+        events (period, time, reason, scales before and after), JSON-ready."""
+        if self.safety is None:
+            return {"steps": self._steps, "tare_offset": None, "tare_samples": 0, "supervisor": None}
+        return {"steps": self._steps, **self.safety.report()}
 
     def observation(self, pose: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """The raw observation the policy takes: TCP pose (6) and the gravity-compensated wrench (6)
@@ -261,9 +306,25 @@ class Controller:
     def step(self, pose, wrench) -> np.ndarray:
         """One control period: TCP pose [x, y, z, th_x, th_y, th_z] (hole frame, m, rad) and the wrist
         wrench [F, M] (sensor frame, N, N m) -> TCP increment (6), saturated."""
-        dec = self.mhcc.read(pose, wrench)  # the controller's low-pass sees each reading once
-        obs = np.concatenate([np.asarray(pose, float), dec.wrench_comp]).astype(np.float32)
-        return self.mhcc.step(pose, wrench, self.policy(obs), decoupled=dec)
+        if self.safety is None:
+            self._steps += 1
+            dec = self.mhcc.read(pose, wrench)  # the controller's low-pass sees each reading once
+            obs = np.concatenate([np.asarray(pose, float), dec.wrench_comp]).astype(np.float32)
+            return self.mhcc.step(pose, wrench, self.policy(obs), decoupled=dec)
+        if self.safety.taring:  # still, in free space: the reading goes to the tare, the robot holds
+            self.safety.add_tare_reading(pose, wrench)
+            if not self.safety.taring:
+                self.mhcc.reset()
+                self.mhcc.wrench_offset = self.safety.tare_offset
+            return np.zeros(6)
+        pose = np.asarray(pose, float)
+        dec = self.mhcc.read(pose, wrench)
+        if self.schedule is not None:  # the service's own evaluation of the schedule (numpy, float64)
+            action = self.schedule.action(observe(pose, dec.wrench_comp, self.mhcc.config.depth_m, self._obs_scale))
+        else:
+            action = self.policy(np.concatenate([pose, dec.wrench_comp]).astype(np.float32))
+        self._steps += 1
+        return supervised_step(self.mhcc, self.safety, pose, dec, action)
 
     @property
     def gains_effective(self) -> np.ndarray:

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import typer
 
-from app.cli import (artefact_cmds, geometry_cmds, learning_cmds, schedule_cmds, service_cmds, sim_cmds, store_cmds,
-                     worker_cmds)
+from app.cli import (artefact_cmds, geometry_cmds, learning_cmds, robustness_cmds, schedule_cmds, service_cmds, sim_cmds,
+                     store_cmds, worker_cmds)
 
 app = typer.Typer(
     name="refit",
@@ -18,7 +18,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-for module in (geometry_cmds, sim_cmds, learning_cmds, schedule_cmds, service_cmds, store_cmds, worker_cmds, artefact_cmds):
+for module in (geometry_cmds, sim_cmds, learning_cmds, schedule_cmds, service_cmds, store_cmds, worker_cmds, artefact_cmds,
+               robustness_cmds):
     module.register(app)
 
 

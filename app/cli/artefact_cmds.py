@@ -114,6 +114,8 @@ def run(
     bundle: Annotated[Path, typer.Argument(metavar="BUNDLE")],
     episodes: Annotated[int, typer.Option(min=1, max=10_000, help="Seeded episodes in simulation.")] = 10,
     as_json: Annotated[bool, typer.Option("--json")] = False,
+    no_supervisor: Annotated[bool, typer.Option("--no-supervisor", help="Switch the bundle's safety supervisor "
+                                                "off (step 17), for comparison; the tare stays.")] = False,
 ) -> None:
     """Drive the MuJoCo environment with the bundle's runtime and print a summary."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -126,7 +128,8 @@ def run(
                   TimeRemainingColumn(), console=console, transient=True, disable=as_json) as bar:
         task = bar.add_task("run", total=episodes)
         try:
-            summary = run_bundle(bundle, episodes, on_episode=lambda k, n: bar.update(task, completed=k))
+            summary = run_bundle(bundle, episodes, on_episode=lambda k, n: bar.update(task, completed=k),
+                                 supervisor=not no_supervisor)
         except BundleError as exc:  # what only loading shows: a policy.onnx that onnxruntime refuses, ...
             _refuse(exc)
     if as_json:
@@ -135,6 +138,10 @@ def run(
         console.print(f"{summary['object']}: success {summary['success_rate']:.0%} over {episodes} episodes, "
                       f"mean force {summary['mean_force_n']:.3g} N, peak {summary['peak_force_n']:.3g} N, "
                       f"mean {summary['mean_steps']:.0f} steps")
+        sup = (summary.get("safety") or {}).get("supervisor")
+        if sup is not None:
+            state = "on" if sup["enabled"] else "off (--no-supervisor)"
+            console.print(f"supervisor {state}: lowered the gains in {sup['insertions_fired']} of {episodes} insertions")
 
 
 def register(app: typer.Typer) -> None:

@@ -345,14 +345,19 @@ class MHCCController:
         self.last_gains_eff: tuple = self._k
         #: the low-pass filter's state (the filtered wrench), None until the first reading
         self.filtered: tuple | None = None
+        #: the wrist sensor's bias (6, sensor frame) subtracted from every reading before the filter:
+        #: the tare's offset (app/control/supervisor.py, step 17); None: no tare
+        self.wrench_offset: tuple | None = None
 
     def reset(self) -> None:
-        """Forget the previous reading and the filter's state (a new insertion)."""
-        self.last, self.filtered = None, None
+        """Forget the previous reading, the filter's state and the tare's offset (a new insertion)."""
+        self.last, self.filtered, self.wrench_offset = None, None, None
 
     def read(self, pose, wrench) -> Decoupled:
         """Filter one sensor reading (the low-pass starts at the first reading) and decouple it (DO)."""
         w = _floats(wrench)
+        if self.wrench_offset is not None:
+            w = [wi - oi for wi, oi in zip(w, self.wrench_offset)]
         y, b = self.filtered, self._beta
         if y is not None and b < 1.0:
             w = [yi + b * (wi - yi) for yi, wi in zip(y, w)]

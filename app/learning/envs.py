@@ -11,14 +11,18 @@ from app.control.etcl import Gains
 ENV_ID = "refit/PegInHole-v0"
 
 
-def peg_in_hole(assembly_object: Any, gains: Gains | dict | None = None, config: Any = None) -> Callable[[], gym.Env]:
-    """A factory for `refit/PegInHole-v0` (imports app.sim lazily, which registers it)."""
+def peg_in_hole(assembly_object: Any, gains: Gains | dict | None = None, config: Any = None,
+                safety: Any = None) -> Callable[[], gym.Env]:
+    """A factory for `refit/PegInHole-v0` (imports app.sim lazily, which registers it); `safety`: the step-17
+    supervisor and tare (`app.control.supervisor.SafetyConfig` or its dict), None: none."""
     import app.sim  # noqa: F401  (registers the env id)
 
     def make() -> gym.Env:
         kwargs: dict[str, Any] = {"assembly_object": assembly_object, "gains": gains}
         if config is not None:
             kwargs["config"] = config
+        if safety is not None:
+            kwargs["safety"] = safety
         return gym.make(ENV_ID, **kwargs)
 
     return make

@@ -35,10 +35,10 @@ CACHED_ENVS = 4
 _ENVS: "OrderedDict[str, Any]" = OrderedDict()
 
 
-def _make_env(assembly: dict, gains: dict | None, config: dict | None):
+def _make_env(assembly: dict, gains: dict | None, config: dict | None, safety: dict | None = None):
     from app.sim.env import EnvConfig, PegInHoleEnv
 
-    return PegInHoleEnv(assembly, gains, EnvConfig.from_dict(config) if config else None)
+    return PegInHoleEnv(assembly, gains, EnvConfig.from_dict(config) if config else None, safety=safety)
 
 
 def run_one(env, schedule: GainSchedule | float | None, seed: int) -> dict:
@@ -56,8 +56,12 @@ def run_one(env, schedule: GainSchedule | float | None, seed: int) -> dict:
         steps += 1
         if term or trunc:
             break
-    return {"seed": int(seed), "return": float(total), "success": bool(info["success"]), "steps": steps,
-            "peak_force_n": peak, "end_force_rms_n": info["end_force_rms_n"], "failure": info["failure"]}
+    record = {"seed": int(seed), "return": float(total), "success": bool(info["success"]), "steps": steps,
+              "peak_force_n": peak, "end_force_rms_n": info["end_force_rms_n"], "failure": info["failure"]}
+    safety = getattr(getattr(env, "unwrapped", env), "safety", None)
+    if safety is not None:  # step 17: what the supervisor and the tare did (only where they run)
+        record["safety"] = safety.report()
+    return record
 
 
 def encode_schedule(schedule: GainSchedule | float | None) -> dict | float | None:
@@ -70,13 +74,14 @@ def decode_schedule(value: dict | float | None) -> GainSchedule | float | None:
     return GainSchedule.from_dict(value) if isinstance(value, dict) else value
 
 
-def cached_env(assembly: dict, gains: dict | None, config: dict | None = None):
-    """This process's env for (object, gains, config), built once: a MuJoCo model takes a second to
+def cached_env(assembly: dict, gains: dict | None, config: dict | None = None, safety: dict | None = None):
+    """This process's env for (object, gains, config, safety), built once: a MuJoCo model takes a second to
     compile, a chunk of episodes a few. The least recently used of more than CACHED_ENVS is closed."""
-    key = hashlib.sha256(json.dumps([assembly, gains, config], sort_keys=True).encode()).hexdigest()
+    parts = [assembly, gains, config] + ([safety] if safety else [])  # without safety: the keys of before
+    key = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
     env = _ENVS.pop(key, None)
     if env is None:
-        env = _make_env(assembly, gains, config)
+        env = _make_env(assembly, gains, config, safety)
     _ENVS[key] = env
     while len(_ENVS) > CACHED_ENVS:
         _ENVS.popitem(last=False)[1].close()
@@ -86,8 +91,8 @@ def cached_env(assembly: dict, gains: dict | None, config: dict | None = None):
 def run_episodes(env_spec: dict, episodes: Sequence[tuple[dict | float | None, int]],
                  after_episode: Callable[[int], Any] | None = None) -> list[dict]:
     """Records of encoded (schedule, seed) pairs on the cached env of `env_spec` {"assembly", "gains",
-    "config"}; `after_episode(done)` runs after each one (a claim's renewal)."""
-    env = cached_env(env_spec["assembly"], env_spec.get("gains"), env_spec.get("config"))
+    "config", optionally "safety"}; `after_episode(done)` runs after each one (a claim's renewal)."""
+    env = cached_env(env_spec["assembly"], env_spec.get("gains"), env_spec.get("config"), env_spec.get("safety"))
     out = []
     for schedule, seed in episodes:
         out.append(run_one(env, decode_schedule(schedule), int(seed)))
@@ -96,10 +101,10 @@ def run_episodes(env_spec: dict, episodes: Sequence[tuple[dict | float | None, i
     return out
 
 
-def _init(assembly: dict, gains: dict | None, config: dict | None) -> None:
+def _init(assembly: dict, gains: dict | None, config: dict | None, safety: dict | None = None) -> None:
     global _ENV
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _ENV = _make_env(assembly, gains, config)
+    _ENV = _make_env(assembly, gains, config, safety)
 
 
 def _work(job: tuple) -> dict:
@@ -112,8 +117,10 @@ class ScheduleEpisodes:
     runs after every episode's result (a job's cancel check: it raises to stop the batch)."""
 
     def __init__(self, assembly: dict, gains: dict | None = None, config: dict | None = None, processes: int = 1,
-                 check: Callable[[], Any] | None = None):
+                 check: Callable[[], Any] | None = None, safety: dict | None = None):
         self.assembly, self.gains, self.config = assembly, gains, config
+        #: step 17: the supervisor and tare the episodes run with (`SafetyConfig.to_dict()`); None: none
+        self.safety = safety
         self.processes = max(1, int(processes))
         self.check = check or (lambda: None)
         self._env = None
@@ -127,7 +134,7 @@ class ScheduleEpisodes:
                 import multiprocessing
 
                 self._pool = ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=_init, initargs=(self.assembly, self.gains, self.config))
+                                                 initializer=_init, initargs=(self.assembly, self.gains, self.config, self.safety))
             chunksize = max(1, min(POOL_CHUNK_EPISODES, len(jobs) // (4 * self.processes)))
             flat = []
             for record in self._pool.map(_work, jobs, chunksize=chunksize):
@@ -135,7 +142,7 @@ class ScheduleEpisodes:
                 self.check()
         else:
             if self._env is None:
-                self._env = _make_env(self.assembly, self.gains, self.config)
+                self._env = _make_env(self.assembly, self.gains, self.config, self.safety)
             flat = []
             for s, seed in jobs:
                 flat.append(run_one(self._env, s, seed))

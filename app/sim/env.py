@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -90,6 +91,14 @@ class EnvConfig:
     #: is the moment noise of the same class of sensor, docs/method.md "Step 8")
     force_noise_n: float = 0.1
     moment_noise_nm: float = 0.005
+    #: step 17, the cell model (app/sim/cell.py): a constant bias of the wrist reading per axis, forces [N]
+    #: and moments [N m] in the sensor frame, added after the noise: what a real sensor keeps after taring
+    #: (thermal drift, a tare taken in another pose, the tool's mass error). Zero: today's simulation
+    force_bias_n: tuple[float, ...] = (0.0, 0.0, 0.0)
+    moment_bias_nm: tuple[float, ...] = (0.0, 0.0, 0.0)
+    #: step 17: whole control periods between a reading and the execution of the increment computed from
+    #: it (a robot's command pipeline; the increment is held back this long). 0: today's loop
+    control_latency_periods: int = 0
     #: cutoff of the controller's first-order low-pass on the wrench [Hz] (`ControllerConfig`); 0: off
     wrench_filter_hz: float = 10.0
     #: the end stage: after reaching full depth the peg is held there for this many control periods;
@@ -107,10 +116,24 @@ class EnvConfig:
             raise ValueError("reward_wrench: 'contact' or 'estimate'")
         if self.hold_steps < 0:
             raise ValueError("hold_steps: must be >= 0")
+        for name in ("force_bias_n", "moment_bias_nm"):
+            v = getattr(self, name)
+            if len(v) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
+                raise ValueError(f"{name}: three finite numbers (x, y, z, sensor frame)")
+        if isinstance(self.control_latency_periods, bool) or not isinstance(self.control_latency_periods, int) \
+                or not 0 <= self.control_latency_periods <= 100:
+            raise ValueError("control_latency_periods: an integer, 0 to 100")
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["max_increment"] = list(self.max_increment)
+        # the cell model's fields (step 17) are written only when set: every record made before them (the
+        # presets' recorded tuning, bundles' manifests, the envs' cache keys) reads the same
+        for name, default in CELL_FIELD_DEFAULTS.items():
+            if d[name] == default:
+                del d[name]
+            elif isinstance(d[name], tuple):
+                d[name] = list(d[name])
         return d
 
     @classmethod
@@ -123,7 +146,25 @@ class EnvConfig:
             d["obs_scale"] = ObservationScale.from_dict(d["obs_scale"])
         if "max_increment" in d:
             d["max_increment"] = tuple(d["max_increment"])
+        for name in ("force_bias_n", "moment_bias_nm"):
+            if isinstance(d.get(name), list):
+                d[name] = tuple(d[name])
         return cls(**d)
+
+
+#: the cell model's fields of EnvConfig and their defaults (today's simulation), left out of `to_dict`
+CELL_FIELD_DEFAULTS = {"force_bias_n": (0.0, 0.0, 0.0), "moment_bias_nm": (0.0, 0.0, 0.0), "control_latency_periods": 0}
+
+
+def _safety_layer(safety: Any, controller: ControllerConfig):
+    """The env's `SafetyLayer` from a `SafetyConfig`, its dict (the manifest's `supervisor` / `tare` blocks)
+    or None (none: today's env)."""
+    if safety is None:
+        return None
+    from app.control.supervisor import SafetyConfig, SafetyLayer
+
+    cfg = safety if isinstance(safety, SafetyConfig) else SafetyConfig.from_dict(safety)
+    return SafetyLayer(controller, cfg) if cfg.active else None
 
 
 def preset_group(assembly: Assembly) -> str | None:
@@ -180,7 +221,8 @@ class PegInHoleEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, assembly_object: Any, gains: Any = None, config: EnvConfig | dict | None = None):
+    def __init__(self, assembly_object: Any, gains: Any = None, config: EnvConfig | dict | None = None,
+                 safety: Any = None):
         super().__init__()
         if isinstance(config, dict):
             config = EnvConfig.from_dict(config)
@@ -191,6 +233,11 @@ class PegInHoleEnv(gym.Env):
         self.plant = Plant(self.scene)
         self.controller_config = controller_config(self.scene, self.config)
         self.controller = MHCCController(self.gains, self.controller_config)
+        # step 17: the safety supervisor and the tare around the compliance law (app/control/supervisor.py),
+        # the same code as the bundle's runtime; None (the default): today's controller, bit for bit
+        self.safety = _safety_layer(safety, self.controller_config)
+        #: the tare's readings of the last reset, (pose, raw reading) each: what a runtime is given meanwhile
+        self.tare_readings: list[tuple[np.ndarray, np.ndarray]] = []
         self.observation_space = spaces.Box(
             -self.config.obs_scale.clip, self.config.obs_scale.clip, shape=(12,), dtype=np.float32
         )
@@ -201,6 +248,10 @@ class PegInHoleEnv(gym.Env):
         self._hold, self._hold_f2 = 0, 0.0
         self._wrench = np.zeros(6)
         self._dec = None
+        bias = np.array([*self.config.force_bias_n, *self.config.moment_bias_nm], dtype=float)
+        self._bias = bias if np.any(bias) else None  # None: no addition at all (today's numbers, bit for bit)
+        self._latency = self.config.control_latency_periods
+        self._pending: deque = deque()
 
     # -- helpers --------------------------------------------------------------------------
     def _read(self) -> None:
@@ -211,6 +262,8 @@ class PegInHoleEnv(gym.Env):
             w[:3] += self.np_random.normal(0.0, c.force_noise_n, 3)
         if c.moment_noise_nm > 0:
             w[3:] += self.np_random.normal(0.0, c.moment_noise_nm, 3)
+        if self._bias is not None:
+            w += self._bias
         self._wrench = w
         self._pose = self.plant.pose()
         self._dec = self.controller.read(self._pose, w)
@@ -265,16 +318,34 @@ class PegInHoleEnv(gym.Env):
         self.controller = MHCCController(self.gains, self.controller_config)
         self._t = 0
         self._hold, self._hold_f2 = 0, 0.0
+        self._pending = deque(np.zeros(6) for _ in range(self._latency))
+        self.tare_readings = []
+        if self.safety is not None:
+            self.safety.reset()
+            while self.safety.taring:  # the robot still, in free space: its readings give the sensor's bias
+                self._read()
+                self.tare_readings.append((self._pose.copy(), self._wrench.copy()))
+                self.safety.add_tare_reading(self._pose, self._wrench)
+                self.plant.hold(1)
+            self.controller.reset()  # the filter starts at the first tared reading, as the runtime's does
+            self.controller.wrench_offset = self.safety.tare_offset
         self._read()
         return self._obs(), self._info()
 
     def step(self, action):
+        if self.safety is not None:
+            from app.control.supervisor import supervised_step
+
+            return self.advance(supervised_step(self.controller, self.safety, self._pose, self._dec, action))
         dr = self.controller.step(self._pose, self._wrench, action, decoupled=self._dec)
         return self.advance(dr)
 
     def advance(self, increment):
         """Execute one TCP increment (from this env's controller or a bundle's runtime) and judge it:
         the Gymnasium step tuple. Every controller is measured by this one function."""
+        if self._latency:  # the robot executes the increment computed `latency` periods ago
+            self._pending.append(np.array(increment, dtype=float))
+            increment = self._pending.popleft()
         self.plant.step(increment)
         self._t += 1
         self._read()
@@ -319,6 +390,7 @@ class PegInHoleEnv(gym.Env):
             "pose": self._pose.copy(),
             "controller": copy.deepcopy((self.controller.last, self.controller.last_gains_eff, self.controller.filtered)),
             "rng": copy.deepcopy(self.np_random.bit_generator.state),
+            "pending": [a.copy() for a in self._pending],
         }
 
     def set_state(self, snapshot: dict) -> None:
@@ -330,3 +402,4 @@ class PegInHoleEnv(gym.Env):
         self.controller.last, self.controller.last_gains_eff, self.controller.filtered = copy.deepcopy(snapshot["controller"])
         self._dec = decouple(self._pose, self.controller.filtered, self.controller_config)
         self.np_random.bit_generator.state = copy.deepcopy(snapshot["rng"])
+        self._pending = deque(a.copy() for a in snapshot.get("pending", ()))

@@ -26,7 +26,8 @@ from app.api.object_pages import objects_page
 from app.api.routers import API_PREFIX, responses
 from app.api.schemas import DbId, EtclOut, ObjectOut, Page
 from app.control.etcl import Gains, Reference, features, reconfigure
-from app.control.geometry import AssemblyObject, FieldError, GeometryError, field_errors_from_pydantic, parse_assembly_object
+from app.control.geometry import (AssemblyObject, FieldError, GeometryError, UnionSection, field_errors_from_pydantic,
+                                  parse_assembly_object, section_cost)
 from app.registry.db import sqlite_write_lock
 from app.registry.models import AssemblyObjectRow, Controller, Job
 
@@ -131,7 +132,10 @@ async def _parse_create(request: Request) -> tuple[AssemblyObject, dict[str, Any
         data, report, digest = await _cad_import(request)
         identity: dict[str, Any] = {"cad_file": digest, "report": report}
     elif not ctype or ctype.split(";")[0].strip().endswith("json"):  # as FastAPI reads a JSON body
-        return await run_heavy(assembly_spec_from_json, await request.body()), {}
+        body = await request.body()
+        if len(body) <= INLINE_BODY_BYTES:  # microseconds: a thread hop would cost more than the work
+            return assembly_spec_from_json(body), {}
+        return await run_heavy(assembly_spec_from_json, body), {}
     else:
         raise ApiError(415, "send application/json (an assembly object) or multipart/form-data (a CAD file)")
     return assembly_spec(data), identity
@@ -154,6 +158,22 @@ def assembly_spec_from_json(raw: bytes) -> AssemblyObject:
     return assembly_spec(data)
 
 
+#: What the event loop does itself, because a thread hop costs more than the work (issue 31, item 9: a
+#: POST /objects made three hops): a JSON body up to this size is parsed inline (tens of microseconds),
+#: and a section up to this cost (`section_cost`, in vertices) is resolved inline (a rectangle or a small
+#: polygon: 0.2-0.5 ms). Anything heavier goes to the heavy pool (app/api/heavy.py).
+INLINE_BODY_BYTES = 16 * 1024
+INLINE_SECTION_COST = 64
+
+
+async def _features_soon(spec: AssemblyObject) -> dict[str, Any]:
+    """`_features_of` on the event loop for a light section, on the heavy pool for anything else."""
+    # a union goes to the pool whatever it holds: its cost is counted there, with the tree's size bound first
+    if not isinstance(spec.section, UnionSection) and section_cost(spec.section) <= INLINE_SECTION_COST:
+        return _features_of(spec)
+    return await run_heavy(_features_of, spec)
+
+
 def _features_of(spec: AssemblyObject) -> dict[str, Any]:
     """The features of the object resolved; CPU-bound (up to `MAX_VERTICES`): run with `run_heavy`."""
     feats = features(parse_assembly_object(spec))  # geometric checks; GeometryError -> 422
@@ -167,7 +187,7 @@ async def preview_object(request: Request, _: ReadKey) -> JSONResponse:
     """What `POST /objects` would store, without storing it: the object, its features, and for a CAD
     file the import report (format, axis, extent, kind). The dashboard's form previews with it."""
     spec, identity = await _parse_create(request)
-    feats = await run_heavy(_features_of, spec)
+    feats = await _features_soon(spec)
     return JSONResponse({"object": spec.model_dump(mode="json"), "features": feats, "import": identity.get("report")})
 
 
@@ -181,7 +201,7 @@ async def create_object(request: Request, session: SessionDep, idem: Idempotency
     reads it. Bad geometry or a refused file gets 422 with the field path and the reason.
     """
     spec, identity = await _parse_create(request)
-    feats = await run_heavy(_features_of, spec)  # the CPU part on the heavy pool, the database part on the default one
+    feats = await _features_soon(spec)
     return await run_in_threadpool(_store, session, idem, spec, identity, feats)
 
 
