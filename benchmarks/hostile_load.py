@@ -132,8 +132,12 @@ class Load:
         self.tallies: dict[str, Tally] = {}
         self.committed_controllers: list[int] = []
 
-    def _client(self, scope: str, timeout: float = 30) -> httpx.Client:
-        return httpx.Client(base_url=self.server.base_url, headers={"X-API-Key": self.keys[scope]}, timeout=timeout)
+    def _client(self, scope: str, timeout: float = 30, connections: int = 10) -> httpx.Client:
+        # Idle connections are dropped before the server's keep-alive (REFIT_KEEP_ALIVE_S, 5 s) closes them, as a
+        # well-behaved client does: at httpx's default of 5 s a request could meet a connection the server was
+        # closing at that moment (a ReadError that says nothing about the server).
+        return httpx.Client(base_url=self.server.base_url, headers={"X-API-Key": self.keys[scope]}, timeout=timeout,
+                            limits=httpx.Limits(max_connections=connections, keepalive_expiry=2.0))
 
     def circles(self) -> None:
         t = self.tallies.setdefault("circles", Tally())
@@ -148,12 +152,12 @@ class Load:
     def svg(self) -> None:
         t = self.tallies.setdefault("svg", Tally())
         path = f"/ui/objects/{self.heavy_id}/section.svg"
-        with httpx.Client(base_url=self.server.base_url, headers={"X-API-Key": self.keys["read"], "Accept": "image/svg+xml"},
-                          timeout=30, limits=httpx.Limits(max_connections=48)) as c:  # one client, 48 connections
+        with self._client("read", connections=48) as c:  # one client, 48 connections
             for _ in range(100):
                 if self.stop.is_set():
                     break
-                threads = [threading.Thread(target=lambda: _timed(t, lambda: c.get(path))) for _ in range(48)]
+                threads = [threading.Thread(target=lambda: _timed(t, lambda: c.get(path, headers={"Accept": "image/svg+xml"})))
+                           for _ in range(48)]
                 for th in threads:
                     th.start()
                 for th in threads:
