@@ -332,6 +332,6 @@ class Controller:
         return self.mhcc.last_gains_eff
 
 
-def load_bytes(data: bytes) -> Controller:
+def load_bytes(data: bytes, supervisor: bool = True) -> Controller:
     """`Controller.load` for a bundle held in memory (e.g. downloaded from the registry)."""
-    return Controller.load(io.BytesIO(data))  # type: ignore[arg-type]
+    return Controller.load(io.BytesIO(data), supervisor=supervisor)  # type: ignore[arg-type]

@@ -13,7 +13,6 @@ and OUT.records.jsonl (the finished cells: rerun the same command after a kill t
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -143,7 +142,7 @@ def robustness_cmd(
             fail(str(exc))
     res["controller"] = ctrl["source"]
     res["command"] = "refit experiment robustness " + " ".join(
-        [obj, controller.name] + [f"--scenario {s}" for s in (scenario or [])] + [f"--starts {starts}"])
+        [Path(obj).name, controller.name] + [f"--scenario {s}" for s in (scenario or [])] + [f"--starts {starts}"])
     Path(f"{out}.json").write_text(json.dumps(res, indent=1) + "\n")
     plot_heatmap(res, f"{out}.png")
 

@@ -3,7 +3,7 @@ that differs from the model it was searched on. numpy and the standard library o
 inside the bundle's `refit_runtime/` and runs there exactly as in the service's simulation.
 
     layer = SafetyLayer(controller_config, SafetyConfig(supervisor=SupervisorConfig.for_best_constant(0.35),
-                                                        tare=TareConfig(samples=10)))
+                                                        tare=TareConfig(samples=50)))
     layer.reset()                                    # before each insertion
     while layer.taring: layer.add_tare_reading(pose, wrench)          # N readings in free space, robot still
     mhcc.reset(); mhcc.wrench_offset = layer.tare_offset
@@ -44,8 +44,11 @@ an oscillation: the energy the admittance can inject per period falls with the g
 happens once (latched) or with hysteresis (recovery after a quiet interval), never at the rate of the
 sensor's noise. Lowering a gain only slows the correction (a longer insertion, more contact force in
 the worst case, bounded by the floor's behaviour); it never raises the loop gain. The measured check is
-docs/results/step17_supervisor.json ("hair_trigger"): a supervisor that fires at the first period in
-the nominal and the stiff cell, with no new failure and peaks no higher than the floor's constant.
+docs/results/step17_supervisor*.json ("schedule + hair trigger"): a supervisor that acts at the second
+period shows, in every cell, no failure and the floor constant's own peaks. What a switch does not
+guarantee: that a chatter already excited dies out. The contact is an impact, and at 3x stiffness one
+start of 24 kept bouncing at the best constant's gains after a late switch; a floor one scan step lower
+(`FLOOR_STEP_BELOW_BEST`) ended it. The floor must be stable and absorbing over the cell model.
 
 **The tare** (`Tare`): the runtime removes the wrist sensor's bias at the start of an insertion, as
 integrators do: with the robot still, in free space, before any contact, it averages the first
@@ -66,6 +69,10 @@ import numpy as np
 from app.control.controller import ControllerConfig, _floats, _rot, gravity_compensate
 
 MODES = ("chatter", "stiffness", "both")
+#: the floor one constant-scan step (sqrt 2) below the best constant: measured on A5 at 3x stiffness, a chatter
+#: already excited at depth persists at the best constant's gains and dies out at this one
+#: (docs/results/step17_supervisor*.json); `for_best_constant(scale, factor=FLOOR_STEP_BELOW_BEST)`
+FLOOR_STEP_BELOW_BEST = 1.0 / math.sqrt(2.0)
 REASONS = ("chatter", "growth", "force ceiling", "stiffness", "recovered")
 
 
@@ -135,12 +142,15 @@ class SupervisorConfig:
     #: is stable over the cell model (today the best constant's, `for_best_constant`; gamma at 1 as the
     #: schedule keeps it). Where the schedule's own scale is lower, it is kept
     floor_scales: tuple[float, ...] = (0.5, 0.5, 0.5, 0.5, 0.5, 1.0)
-    #: periods of the chatter RMS's window (of the force's second difference) [control periods]
-    window_periods: int = 8
+    #: periods of the chatter RMS's window (of the force's second difference) [control periods]: short,
+    #: because past the limit a contact's bounces grow about twofold a period (A5 at 3x stiffness)
+    window_periods: int = 4
     #: chatter: the window's RMS of ||F_k - 2 F_{k-1} + F_{k-2}|| [N] above which a period counts
-    chatter_threshold_n: float = 0.6
+    #: (calibrate it on the nominal cell: `calibrate_threshold`; A5's is 1.49 N, 1.25x the largest of 32
+    #: nominal starts of its searched schedule)
+    chatter_threshold_n: float = 1.5
     #: chatter: consecutive periods above the threshold before the supervisor acts
-    persist_periods: int = 3
+    persist_periods: int = 1
     #: growth: act when the chatter RMS has grown this many times over one window (0: off)
     growth_ratio: float = 0.0
     #: growth: ... and is above this [N] (the RMS of a quiet contact is a few hundredths)
@@ -152,10 +162,11 @@ class SupervisorConfig:
     recovery_periods: int = 0
     #: stiffness mode: the filtered |F| [N] that marks the first contact
     contact_force_n: float = 1.0
-    #: stiffness mode: periods after the first contact over which |F| is regressed on the approach
-    stiffness_window_periods: int = 4
-    #: stiffness mode: the slope d|F| / d(commanded approach) [N/m] of the nominal cell (measured in the
-    #: nominal simulation on calibration starts, `calibrate_stiffness`); None: the mode cannot act
+    #: stiffness mode: periods after the first contact in which its peak |F| is sought
+    stiffness_window_periods: int = 3
+    #: stiffness mode: the first contact's peak |F| per metre of commanded approach since the last period in
+    #: free space [N/m] in the nominal cell (measured in the nominal simulation on calibration starts,
+    #: `calibrate_stiffness`); None: the mode cannot act
     nominal_stiffness_n_per_m: float | None = None
     #: stiffness mode: rescale only where estimate / nominal exceeds 1 + this (the estimate's spread
     #: over the nominal cell's starts)
@@ -190,9 +201,11 @@ class SupervisorConfig:
                                   f"mode {self.mode!r} needs the nominal cell's stiffness (calibrate_stiffness)")
 
     @classmethod
-    def for_best_constant(cls, scale: float, **kw: Any) -> "SupervisorConfig":
-        """A supervisor whose floor is the constant scale `scale` of the ETCL gains (gamma at 1)."""
-        return cls(floor_scales=(float(scale),) * 5 + (1.0,), **kw)
+    def for_best_constant(cls, scale: float, factor: float = 1.0, **kw: Any) -> "SupervisorConfig":
+        """A supervisor whose floor is `factor` times the constant scale `scale` of the ETCL gains (gamma at
+        1); `factor=FLOOR_STEP_BELOW_BEST` is the floor that step 17's measurement found to stop an excited
+        chatter at 3x stiffness."""
+        return cls(floor_scales=(float(scale) * float(factor),) * 5 + (1.0,), **kw)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -209,11 +222,16 @@ class SupervisorConfig:
 class TareConfig:
     """The wrist sensor's tare at the start of an insertion; travels as the manifest's `tare` block."""
 
-    #: readings averaged for the bias, with the robot still in free space (at 100 Hz, 10 = 0.1 s);
-    #: the caller guarantees free space for these periods
-    samples: int = 10
+    #: readings averaged for the bias, with the robot still in free space (at 100 Hz, 50 = 0.5 s);
+    #: the caller guarantees free space for these periods. The offset's error is the noise / sqrt(samples)
+    samples: int = 50
     #: on/off (off: no tare; the block documents what the bundle was evaluated with)
     enabled: bool = True
+    #: tare the moments too; off: forces only. The compliance law integrates whatever constant error is
+    #: left in a reading (dp = K F every period), and the tare's own error is the noise over sqrt(samples):
+    #: a moment error of 0.0016 N m (0.005 N m noise, 10 samples) tilts A5's peg enough to cost 38 % of
+    #: the best constant's return, where a force error of 0.03 N costs 6 % (step 17's measurement)
+    moments: bool = False
 
     def __post_init__(self) -> None:
         if not 1 <= self.samples <= 10_000:
@@ -302,8 +320,11 @@ class Supervisor:
         self._quiet = 0
         self.chatter_rms_n = 0.0
         self.peak_chatter_rms_n = 0.0
-        #: stiffness mode: (approach, |F|) after the first contact, the estimate [N/m] and the factor (<= 1)
-        self._contact: list[tuple[float, float]] = []
+        #: stiffness mode: the approach at the last period in free space, the first contact's periods so
+        #: far and its peak (approach, |F|), the estimate [N/m] and the factor (<= 1)
+        self._free_approach = 0.0
+        self._contact_periods = 0
+        self._contact_peak = (0.0, 0.0)
         self.stiffness_n_per_m: float | None = None
         self.stiffness_factor = 1.0
 
@@ -319,25 +340,28 @@ class Supervisor:
         return math.sqrt(sum(self._d2) / len(self._d2))
 
     def _stiffness(self, force: float, approach_m: float | None) -> float | None:
-        """The first contact's slope d|F| / d(approach) by least squares, once its window is full."""
+        """The first contact's stiffness, once its window is over: its peak |F| over the commanded approach
+        from the last period in free space (|F| below half the contact force) to the peak.
+
+        Why the peak and not a regression: in this simulation (and a chamfered real part) the first contact
+        is an impact of 1-3 periods, after which the compliance has already moved the peg off; within it,
+        the force the same approach builds scales with the contact's stiffness (through the filter)."""
         cfg = self.config
         if approach_m is None or self.stiffness_n_per_m is not None:
             return None
-        if not self._contact and force < cfg.contact_force_n:
+        if self._contact_periods == 0:
+            if force < 0.5 * cfg.contact_force_n:
+                self._free_approach = float(approach_m)
+            if force < cfg.contact_force_n:
+                return None
+        self._contact_periods += 1
+        if force > self._contact_peak[1]:
+            self._contact_peak = (float(approach_m), force)
+        if self._contact_periods < cfg.stiffness_window_periods:
             return None
-        self._contact.append((float(approach_m), force))
-        if len(self._contact) <= cfg.stiffness_window_periods:
-            return None
-        xs = [p[0] for p in self._contact]
-        ys = [p[1] for p in self._contact]
-        mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
-        sxx = sum((x - mx) ** 2 for x in xs)
-        sxy = sum((x - mx) * (y - my) for x, y in zip(xs, ys))
-        # no approach over the window (the compliance backed off at once): a wall much stiffer than the
-        # controller's give; read as the largest slope the window can show
-        slope = sxy / sxx if sxx > 1e-18 else math.inf
-        self.stiffness_n_per_m = slope
-        return slope
+        travel = self._contact_peak[0] - self._free_approach
+        self.stiffness_n_per_m = self._contact_peak[1] / max(travel, 1e-6)  # 1 um: a wall at once
+        return self.stiffness_n_per_m
 
     def _event(self, reason: str, value: float, before: list, after: list) -> None:
         self.events.append(SupervisorEvent(self.steps, self.steps * self.period, reason, float(value),
@@ -440,7 +464,8 @@ class Tare:
         self._sum = [a + float(b) for a, b in zip(self._sum, comp)]
         self.count += 1
         if self.count >= self.config.samples:
-            self.offset = tuple(v / self.count for v in self._sum)
+            mean = [v / self.count for v in self._sum]
+            self.offset = tuple(mean if self.config.moments else mean[:3] + [0.0, 0.0, 0.0])
         return self.done
 
 
@@ -514,6 +539,15 @@ def supervised_step(mhcc, layer: SafetyLayer | None, pose, decoupled, action) ->
     if layer is not None:
         layer.record_increment(dr)
     return dr
+
+
+def calibrate_threshold(peaks: list[float], margin: float = 1.25) -> float:
+    """A chatter threshold from the nominal cell: `margin` times the largest peak chatter RMS over calibration
+    starts of the schedule alone (so that it fires on none of them: the nominal cell keeps its value)."""
+    finite = [float(v) for v in peaks if v is not None and math.isfinite(v)]
+    if not finite:
+        raise SupervisorError("chatter_threshold_n", "no calibration start")
+    return margin * max(finite)
 
 
 def calibrate_stiffness(estimates: list[float]) -> float:

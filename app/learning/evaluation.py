@@ -69,7 +69,8 @@ def _evaluate_task(task: dict, on_start: Callable[[int, int], None] | None = Non
     thread in either, so that its numbers do not depend on where it ran)."""
     from app.learning.envs import peg_in_hole
 
-    env_fn = peg_in_hole(task["object"], Gains.from_dict(task["gains"]))
+    # step 17: a task's optional "safety" (the supervisor and tare, `SafetyConfig.to_dict()`) runs in the env
+    env_fn = peg_in_hole(task["object"], Gains.from_dict(task["gains"]), safety=task.get("safety"))
     policy = task.get("policy")
     if policy is None:
         return evaluate_policy(env_fn, None, int(task["starts"]), on_start=on_start)

@@ -10,16 +10,16 @@ Per (candidate, scenario) cell (`cell_summary`): mean return, successes with a W
 and worst peak contact force, insertions whose peak passes the part's force rating, and the paired
 difference to the best constant with its 90 % bootstrap interval (`evaluation.paired_difference`).
 
-The robust score (`ROBUST_SCORE_RULE`, docs/method.md "Step 17: robust evaluation"), written before any run:
-the mean over scenarios of the relative gain over the best constant; a candidate is vetoed (not eligible to
-ship) when on any scenario its paired 90 % interval lies below zero, its peak passes the force rating on a
-scenario where the best constant's never does, or its success's Wilson interval lies wholly below the best
-constant's.
+The robust score (`ROBUST_SCORE_RULE`; docs/method.md, "Step 17: the cell model", "Robust evaluation"),
+written before any run: the mean over scenarios of the relative gain over the best constant; a candidate is
+vetoed (not eligible to ship) when on any scenario its paired 90 % interval lies below zero, its peak passes
+the force rating on a scenario where the best constant's never does, or its success's Wilson interval lies
+wholly below the best constant's.
 
 Records resume: each finished cell is one JSON line of `records_path` (after a header naming the plan's
 digest), written as the cell finishes; a rerun after a kill reads them back and runs only the cells that are
 missing, so a kill loses at most the scenarios in progress. Episodes run on a spawned pool (one scenario's
-candidates a task, so each worker builds that scenario's scene once), through the same `run_episodes` the
+candidates a task, so each worker builds that scenario's scene once), through the same `run_one` the
 schedule search and the cluster's workers run.
 """
 
@@ -117,11 +117,23 @@ def _digest(obj: Any) -> str:
 
 def run_scenario_cells(task: dict) -> dict[str, list[dict]]:
     """One scenario's cells: each candidate's episodes on the scenario's env (built once in this process,
-    `cached_env`). task: {"env_spec", "candidates": [[name, encoded], ...], "seeds"}."""
-    from app.learning.schedule_episodes import run_episodes
+    `cached_env`), each episode `run_one` as the search runs it, with the MuJoCo warnings it raised.
+    task: {"env_spec", "candidates": [[name, encoded], ...], "seeds"}."""
+    from app.learning.schedule_episodes import cached_env, decode_schedule, run_one
 
-    seeds = [int(s) for s in task["seeds"]]
-    return {name: run_episodes(task["env_spec"], [(enc, s) for s in seeds]) for name, enc in task["candidates"]}
+    spec = task["env_spec"]
+    env = cached_env(spec["assembly"], spec.get("gains"), spec.get("config"))
+    out = {}
+    for name, enc in task["candidates"]:
+        schedule, records = decode_schedule(enc), []
+        for seed in task["seeds"]:
+            rec = run_one(env, schedule, int(seed))  # the search's and the cluster's episode, unchanged
+            warnings = env.plant.warnings()  # MuJoCo's counters, cleared by every reset
+            if warnings:
+                rec["mujoco_warnings"] = warnings
+            records.append(rec)
+        out[name] = records
+    return out
 
 
 def _run_in_pool(task: dict) -> dict[str, list[dict]]:
@@ -188,6 +200,7 @@ def cell_summary(episodes: list[dict], best: list[dict] | None, cfg: RobustConfi
         "worst_peak_force_n": float(np.max(peaks)),
         "above_force_rating": int(sum(p > cfg.force_rating_n for p in peaks)),
         "failures": int(sum(bool(e.get("failure")) for e in episodes)),
+        "episodes_with_mujoco_warnings": int(sum(bool(e.get("mujoco_warnings")) for e in episodes)),
         "mean_steps": float(np.mean([e["steps"] for e in episodes])),
         "per_start": {"seed": [e["seed"] for e in episodes], "return": ret, "peak_force_n": peaks, "success": succ},
     }
@@ -254,10 +267,11 @@ def robust_evaluation(assembly: Any, candidates: dict[str, Any], scenarios: Sequ
     seeds = config.seeds()
     plan = {"object": declared.to_dict(), "gains": sims[names[0]].gains.as_dict(), "environment": cfg_env.to_dict(),
             "scenarios": [s.to_dict() for s in scenarios], "candidates": encoded, "config": config.to_dict()}
-    digest = _digest(plan)
+    # the true cells themselves too: records of a scenario simulated otherwise (another cell model) are not resumed
+    digest = _digest({**plan, "true_cells": {name: sim.env_spec() for name, sim in sims.items()}})
     path = Path(records_path) if records_path is not None else None
     done: dict[tuple[str, str], list[dict]] = read_records(path, digest) if path is not None else {}
-    if path is not None and not path.exists():
+    if path is not None and (not path.exists() or path.stat().st_size == 0):  # a kill before the header
         path.parent.mkdir(parents=True, exist_ok=True)
         _append(path, [{"format": FORMAT, "plan": digest}])
     total = len(scenarios) * len(encoded)
@@ -304,6 +318,7 @@ def robust_evaluation(assembly: Any, candidates: dict[str, Any], scenarios: Sequ
         "about": "robust evaluation (app/learning/robust_evaluation.py): candidates x cell scenarios on the same starts",
         "plan_digest": digest,
         "object": declared.name,
+        "object_spec": plan["object"],
         "gains": plan["gains"],
         "environment": plan["environment"],
         "config": config.to_dict(),
@@ -397,8 +412,8 @@ def plot_heatmap(result: dict, path: str | Path, clip: float = 1.0) -> None:
                       for c in cands)
     ax.set_title(f"{result['object']}: gain over the best constant per scenario\n(mean peak force; framed: a veto)"
                  f"\nrobust score: {score}", fontsize=8)
-    bar = fig.colorbar(im, ax=ax, format=matplotlib.ticker.PercentFormatter(1.0))
+    bar = fig.colorbar(im, ax=ax, format=matplotlib.ticker.PercentFormatter(1.0), fraction=0.06, pad=0.03)
     bar.set_label(f"gain (colour clipped at +-{100 * clip:.0f} %)", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)

@@ -99,9 +99,13 @@ class CellRanges:
     """Factor of the robot's servo stiffness at the TCP (`SceneConfig.robot_stiffness_*`; its damping
     follows at the same ratio): a serial arm in an extended pose is softer than declared, never stiffer
     (Factory/FORGE randomise the controller gains, noise level 0.41)."""
-    control_latency_periods: tuple[int, int] = (0, 1)
+    control_latency_periods: tuple[int, int] = (0, 0)
     """Whole control periods between a reading and the execution of its increment (`EnvConfig.
-    control_latency_periods`): a robot's command interface adds a period or more (10 ms at 100 Hz)."""
+    control_latency_periods`): a robot's command interface adds a period or more (10 ms at 100 Hz). Off by
+    default: a robot's latency is a property its vendor states, to be declared in the environment (the
+    search then sees it) rather than designed for as an unknown; it matters: one period halves A5's stable
+    constant scale (x0.177 inserts with return -55, x0.25 and the best constant x0.354 chatter, -416 and
+    -871; docs/results/step17_A5_latency_scan.json). (0, 1) adds it to the grid."""
 
     def __post_init__(self) -> None:
         for name, top in MAX_FACTOR.items():
@@ -173,9 +177,11 @@ class CellScenario:
     """The sensor's force noise [N], absolute; None: the declared environment's. Moments in proportion
     to the declared moment noise."""
     force_bias_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Constant force bias of the wrist reading left after taring, sensor frame [N]."""
+    """Constant force bias of the wrist reading left after taring, sensor frame [N]
+    (`EnvConfig.residual_force_bias_n`: on from the episode's first reading, unseen by a tare)."""
     moment_bias_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Constant moment bias of the wrist reading left after taring, sensor frame [N m]."""
+    """Constant moment bias of the wrist reading left after taring, sensor frame [N m]
+    (`EnvConfig.residual_moment_bias_nm`)."""
     start_error: float = 1.0
     """Factor of the declared start errors (lateral, tilt, yaw)."""
     servo_stiffness: float = 1.0
@@ -234,7 +240,8 @@ class CellScenario:
         return {**self.to_dict(), "absolute": {
             "foundation_modulus_n_per_m3": a.k, "friction": a.mu, "clearance_mm": a.spec.clearance_mm,
             "force_noise_n": c.force_noise_n, "moment_noise_nm": c.moment_noise_nm,
-            "force_bias_n": list(c.force_bias_n), "moment_bias_nm": list(c.moment_bias_nm),
+            "residual_force_bias_n": list(c.residual_force_bias_n),
+            "residual_moment_bias_nm": list(c.residual_moment_bias_nm),
             "initial_lateral_mm": c.initial_lateral_mm, "initial_tilt_deg": c.initial_tilt_deg,
             "initial_yaw_deg": c.initial_yaw_deg, "robot_stiffness_n_per_m": c.scene.robot_stiffness_n_per_m,
             "robot_stiffness_nm_per_rad": c.scene.robot_stiffness_nm_per_rad,
@@ -400,9 +407,10 @@ def apply_scenario(assembly: Any, env_config: EnvConfig | dict | None, scenario:
     if s.force_noise_n is not None and s.force_noise_n != cfg.force_noise_n:
         ratio = cfg.moment_noise_nm / cfg.force_noise_n if cfg.force_noise_n > 0 else MOMENT_PER_FORCE_M
         changes.update(force_noise_n=float(s.force_noise_n), moment_noise_nm=float(s.force_noise_n) * ratio)
-    if any(s.force_bias_n) or any(s.moment_bias_nm):
-        changes.update(force_bias_n=tuple(a + b for a, b in zip(cfg.force_bias_n, s.force_bias_n)),
-                       moment_bias_nm=tuple(a + b for a, b in zip(cfg.moment_bias_nm, s.moment_bias_nm)))
+    if any(s.force_bias_n) or any(s.moment_bias_nm):  # left after taring: a tare in `reset` does not see it
+        changes.update(
+            residual_force_bias_n=tuple(a + b for a, b in zip(cfg.residual_force_bias_n, s.force_bias_n)),
+            residual_moment_bias_nm=tuple(a + b for a, b in zip(cfg.residual_moment_bias_nm, s.moment_bias_nm)))
     if s.start_error != 1.0:
         changes.update(initial_lateral_mm=cfg.initial_lateral_mm * s.start_error,
                        initial_tilt_deg=cfg.initial_tilt_deg * s.start_error,

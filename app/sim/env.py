@@ -23,7 +23,12 @@
 - `reset(seed=...)` draws the start from the seeded RNG (`initial_pose`); `options={"pose": r}` starts
   from a given TCP pose instead.
 - `env.unwrapped.get_state()` / `set_state(snapshot)`: save and restore simulator, controller,
-  step counter, hold, last reading, filter and RNG; stepping afterwards is bit-identical.
+  step counter, hold, last reading, filter and RNG; stepping afterwards is bit-identical (without
+  `safety`: the supervisor's history is not in the snapshot).
+- `safety` (step 17, `app.control.supervisor.SafetyConfig` or its dict, default None: none): the tare
+  (in `reset`, the robot held still for its readings before the episode's clock starts; they are kept
+  in `tare_readings`) and the safety supervisor between the action and the compliance law, the same
+  code as the bundle's runtime (`supervised_step`); `env.unwrapped.safety.report()` says what they did.
 """
 
 from __future__ import annotations
@@ -91,11 +96,17 @@ class EnvConfig:
     #: is the moment noise of the same class of sensor, docs/method.md "Step 8")
     force_noise_n: float = 0.1
     moment_noise_nm: float = 0.005
-    #: step 17, the cell model (app/sim/cell.py): a constant bias of the wrist reading per axis, forces [N]
-    #: and moments [N m] in the sensor frame, added after the noise: what a real sensor keeps after taring
-    #: (thermal drift, a tare taken in another pose, the tool's mass error). Zero: today's simulation
+    #: step 17: the sensor's constant offset per axis, forces [N] and moments [N m] in the sensor frame, added
+    #: after the noise to every reading, the tare's included (so a tare removes it; without one it stays).
+    #: Zero: today's simulation
     force_bias_n: tuple[float, ...] = (0.0, 0.0, 0.0)
     moment_bias_nm: tuple[float, ...] = (0.0, 0.0, 0.0)
+    #: step 17: the bias LEFT AFTER TARING, forces [N] and moments [N m] per axis, sensor frame: added from the
+    #: episode's first reading on, after the tare's readings in `reset` (a tare cannot see it: drift since the
+    #: tare, a tare taken in another pose). The cell model's bias (`app.sim.cell`) is this one; without a tare
+    #: it reads exactly as `force_bias_n` does. Zero: today's simulation
+    residual_force_bias_n: tuple[float, ...] = (0.0, 0.0, 0.0)
+    residual_moment_bias_nm: tuple[float, ...] = (0.0, 0.0, 0.0)
     #: step 17: whole control periods between a reading and the execution of the increment computed from
     #: it (a robot's command pipeline; the increment is held back this long). 0: today's loop
     control_latency_periods: int = 0
@@ -116,7 +127,7 @@ class EnvConfig:
             raise ValueError("reward_wrench: 'contact' or 'estimate'")
         if self.hold_steps < 0:
             raise ValueError("hold_steps: must be >= 0")
-        for name in ("force_bias_n", "moment_bias_nm"):
+        for name in ("force_bias_n", "moment_bias_nm", "residual_force_bias_n", "residual_moment_bias_nm"):
             v = getattr(self, name)
             if len(v) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
                 raise ValueError(f"{name}: three finite numbers (x, y, z, sensor frame)")
@@ -146,14 +157,16 @@ class EnvConfig:
             d["obs_scale"] = ObservationScale.from_dict(d["obs_scale"])
         if "max_increment" in d:
             d["max_increment"] = tuple(d["max_increment"])
-        for name in ("force_bias_n", "moment_bias_nm"):
+        for name in ("force_bias_n", "moment_bias_nm", "residual_force_bias_n", "residual_moment_bias_nm"):
             if isinstance(d.get(name), list):
                 d[name] = tuple(d[name])
         return cls(**d)
 
 
 #: the cell model's fields of EnvConfig and their defaults (today's simulation), left out of `to_dict`
-CELL_FIELD_DEFAULTS = {"force_bias_n": (0.0, 0.0, 0.0), "moment_bias_nm": (0.0, 0.0, 0.0), "control_latency_periods": 0}
+CELL_FIELD_DEFAULTS = {"force_bias_n": (0.0, 0.0, 0.0), "moment_bias_nm": (0.0, 0.0, 0.0),
+                       "residual_force_bias_n": (0.0, 0.0, 0.0), "residual_moment_bias_nm": (0.0, 0.0, 0.0),
+                       "control_latency_periods": 0}
 
 
 def _safety_layer(safety: Any, controller: ControllerConfig):
@@ -250,6 +263,9 @@ class PegInHoleEnv(gym.Env):
         self._dec = None
         bias = np.array([*self.config.force_bias_n, *self.config.moment_bias_nm], dtype=float)
         self._bias = bias if np.any(bias) else None  # None: no addition at all (today's numbers, bit for bit)
+        residual = np.array([*self.config.residual_force_bias_n, *self.config.residual_moment_bias_nm], dtype=float)
+        self._residual = residual if np.any(residual) else None
+        self._residual_on = True  # off only during `reset`'s tare readings
         self._latency = self.config.control_latency_periods
         self._pending: deque = deque()
 
@@ -264,6 +280,8 @@ class PegInHoleEnv(gym.Env):
             w[3:] += self.np_random.normal(0.0, c.moment_noise_nm, 3)
         if self._bias is not None:
             w += self._bias
+        if self._residual is not None and self._residual_on:
+            w += self._residual
         self._wrench = w
         self._pose = self.plant.pose()
         self._dec = self.controller.read(self._pose, w)
@@ -319,6 +337,7 @@ class PegInHoleEnv(gym.Env):
         self._t = 0
         self._hold, self._hold_f2 = 0, 0.0
         self._pending = deque(np.zeros(6) for _ in range(self._latency))
+        self._residual_on = False  # the tare's readings (if any) do not see the bias left after taring
         self.tare_readings = []
         if self.safety is not None:
             self.safety.reset()
@@ -329,6 +348,7 @@ class PegInHoleEnv(gym.Env):
                 self.plant.hold(1)
             self.controller.reset()  # the filter starts at the first tared reading, as the runtime's does
             self.controller.wrench_offset = self.safety.tare_offset
+        self._residual_on = True
         self._read()
         return self._obs(), self._info()
 

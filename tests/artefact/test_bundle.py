@@ -52,7 +52,8 @@ def bundle(agent_dir, tmp_path_factory) -> Path:
 def test_bundle_layout_and_manifest(bundle):
     with zipfile.ZipFile(bundle) as zf:
         names = set(zf.namelist())
-    runtime = {f"refit_runtime/{m}" for m in ("__init__.py", "controller.py", "schedule.py", "manifest.py", "runtime.py")}
+    runtime = {f"refit_runtime/{m}" for m in ("__init__.py", "controller.py", "schedule.py", "supervisor.py", "manifest.py",
+                                               "runtime.py")}
     assert names == {"manifest.json", "manifest.sha256", "policy.onnx", "policy.safetensors", "ros2_controllers.yaml", "README.md",
                      *runtime}
     manifest, files = read_verified(bundle)

@@ -2,6 +2,7 @@
 records that resume after a kill, and one tiny run on the simulation."""
 
 import json
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -126,3 +127,26 @@ def test_a_tiny_run_on_the_simulation(tmp_path):
     assert len(gain_table(res)) == 6
     plot_heatmap(res, tmp_path / "h.png")
     assert (tmp_path / "h.png").stat().st_size > 1000
+
+
+def test_the_cli_on_a_schedule_file(tmp_path):
+    """`refit experiment robustness` on a seed registry's search record: its scan gives the best constant;
+    a bad scenario exits 2 naming the quantity."""
+    from typer.testing import CliRunner
+
+    from app.cli import app
+
+    out = tmp_path / "a4"
+    record = Path(__file__).resolve().parents[2] / "models_store" / "seed" / "A" / "4" / "schedule.json"
+    args = ["experiment", "robustness", "A4", str(record), "--scenario", "nominal",
+            "--scenario", "force_bias_z=0.3", "--starts", "2", "--processes", "1", "--out", str(out)]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.with_suffix(".json").read_text())
+    assert data["candidates"][BEST_CONSTANT] == 0.25  # the search record's scan
+    assert set(data["cells"]) == {BEST_CONSTANT, "constant_etcl", "schedule"}
+    assert out.with_suffix(".png").is_file() and "robust champion" in res.output
+    again = CliRunner().invoke(app, args)  # everything resumes from the records
+    assert again.exit_code == 0 and "6 cells resumed" in again.output.replace("\n", " ")
+    bad = CliRunner().invoke(app, args[:4] + ["--scenario", "stifness=3"])
+    assert bad.exit_code == 2 and "scenario" in bad.output

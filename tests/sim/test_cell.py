@@ -49,8 +49,10 @@ def test_grid_is_deterministic_and_holds_nominal_and_extremes():
     assert len(set(names)) == len(names)
     for name in ("contact_stiffness_x0.5", "contact_stiffness_x3", "friction_x0.5", "friction_x2", "clearance_x0.5",
                  "clearance_x1.5", "start_error_x1.5", "servo_stiffness_x0.3", "force_noise_0.3N",
-                 "force_bias_z+0.3N", "force_bias_z-0.3N", "force_bias_x+0.3N", "latency_1"):
+                 "force_bias_z+0.3N", "force_bias_z-0.3N", "force_bias_x+0.3N", "moment_bias_x+0.015Nm"):
         assert name in names
+    assert "latency_1" not in names  # off by default (a declared property of the robot)
+    assert "latency_1" in [s.name for s in scenario_grid(CellRanges(control_latency_periods=(0, 1)), 0)]
     joints = [s for s in a if s.name.startswith("joint_")]
     assert len(joints) == 3
     other = [s for s in scenario_grid(CellRanges(), 3, seed=8) if s.name.startswith("joint_")]
@@ -87,7 +89,8 @@ def test_apply_scenario_changes_only_the_simulation():
         c = sim.env_config
         assert c.scene.robot_stiffness_n_per_m == pytest.approx(cfg.scene.robot_stiffness_n_per_m * s.servo_stiffness)
         assert c.initial_tilt_deg == pytest.approx(cfg.initial_tilt_deg * s.start_error)
-        assert c.force_bias_n == s.force_bias_n and c.control_latency_periods == s.control_latency_periods
+        assert c.residual_force_bias_n == s.force_bias_n and c.residual_moment_bias_nm == s.moment_bias_nm
+        assert c.force_bias_n == (0.0, 0.0, 0.0) and c.control_latency_periods == s.control_latency_periods
         noise = cfg.force_noise_n if s.force_noise_n is None else s.force_noise_n
         assert c.force_noise_n == noise and c.moment_noise_nm == pytest.approx(noise * 0.05)
         # the controller's schedule, period, feed and limits are untouched
@@ -113,7 +116,8 @@ def test_a_true_cell_that_is_not_an_object_names_the_field():
 def test_default_env_config_is_unchanged():
     # the cell fields are left out at their defaults: the presets' recorded tuning compares this dict
     d = EnvConfig().to_dict()
-    assert not {"force_bias_n", "moment_bias_nm", "control_latency_periods"} & set(d)
+    assert not {"force_bias_n", "moment_bias_nm", "residual_force_bias_n", "residual_moment_bias_nm",
+                "control_latency_periods"} & set(d)
     c = EnvConfig(force_bias_n=(0.0, 0.0, 0.3), moment_bias_nm=(0.01, 0.0, 0.0), control_latency_periods=1)
     assert EnvConfig.from_dict(c.to_dict()) == c
     with pytest.raises(ValueError, match="force_bias_n"):
@@ -134,8 +138,27 @@ def test_bias_appears_in_the_reading():
     n1.reset(seed=5)
     n2.reset(seed=5)
     np.testing.assert_allclose(n2.reading - n1.reading, [0, 0, 0.3, 0, 0, 0], atol=1e-12)
-    for e in (a, b, n1, n2):
+    # the cell model's bias (left after taring) reads the same as an offset when nothing tares
+    r = apply_scenario(TARGET, quiet, CellScenario("b", force_bias_n=(0.1, -0.2, 0.3),
+                                                   moment_bias_nm=(0.01, 0.0, -0.02))).make_env()
+    r.reset(seed=3)
+    np.testing.assert_allclose(r.reading, b.reading, atol=1e-12)
+    for e in (a, b, n1, n2, r):
         e.close()
+
+
+def test_a_tare_removes_the_offset_but_not_the_bias_left_after_taring():
+    quiet = dict(force_noise_n=0.0, moment_noise_nm=0.0)
+    offset = PegInHoleEnv(TARGET, None, EnvConfig(**quiet, force_bias_n=(0.0, 0.0, 0.3)), safety={"tare": {"samples": 5}})
+    left = PegInHoleEnv(TARGET, None, EnvConfig(**quiet, residual_force_bias_n=(0.0, 0.0, 0.3)),
+                        safety={"tare": {"samples": 5}})
+    offset.reset(seed=2)
+    left.reset(seed=2)
+    assert offset.controller.wrench_offset[2] == pytest.approx(0.3, abs=1e-6)  # the tare saw the offset
+    assert left.controller.wrench_offset[2] == pytest.approx(0.0, abs=1e-6)  # and not the residual
+    assert left.reading[2] - offset.reading[2] == pytest.approx(0.0, abs=1e-9)  # both in the reading after it
+    offset.close()
+    left.close()
 
 
 def test_latency_holds_the_increment_back():
@@ -156,7 +179,7 @@ def test_latency_holds_the_increment_back():
 def test_every_extreme_steps_without_mujoco_warnings():
     """One short episode (into contact) per scenario of the default grid, at the gains' stable limit."""
     top = GainSchedule.constant(0.707)  # the demo schedule's contact scales sit at this bound
-    for s in scenario_grid(CellRanges(), 2, seed=0):
+    for s in scenario_grid(CellRanges(control_latency_periods=(0, 1)), 2, seed=0):
         env = apply_scenario(TARGET, None, s).make_env()
         obs, _ = env.reset(seed=11)
         for _ in range(70):  # the feed reaches the chamfer in ~4 periods: 66 periods of contact
