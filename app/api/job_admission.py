@@ -7,17 +7,18 @@ caller's own jobs are in the way), the queue's bound 503 (the service is full fo
 
 The count and the insert are one transaction behind one lock, so two requests at quota - 1 cannot
 both pass: on PostgreSQL a transaction-level advisory lock, on SQLite the database's one write lock,
-taken by a write statement before the count (as the bootstrap key does, app/registry/keys.py). Both
+taken by a write statement before the count (`app.registry.db.transaction_lock`, as the bootstrap key). Both
 are held only until the request's commit, a few milliseconds.
 """
 
 from __future__ import annotations
 
-from sqlalchemy import func, select, text, update
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.api.errors import ApiError
 from app.control.geometry import FieldError
+from app.registry.db import transaction_lock
 from app.registry.models import Job
 from app.settings import Settings
 
@@ -26,17 +27,10 @@ _ADMISSION_LOCK = 0x7265666974_6A6F62
 UNFINISHED = ("queued", "running")
 
 
-def _lock_admission(session: Session) -> None:
-    if session.get_bind().dialect.name == "postgresql":
-        session.execute(text(f"SELECT pg_advisory_xact_lock({_ADMISSION_LOCK})"))
-    else:  # SQLite: a write statement takes the write lock until commit, and the count after it sees every commit
-        session.execute(update(Job).where(text("0 = 1")).values(state=Job.state))
-
-
 def admit_job(session: Session, settings: Settings, api_key_id: int) -> None:
     """Lock admission for this transaction and refuse the job when the key is at its quota (429) or the
     queue is full (503); the caller inserts the job (with `api_key_id`) and commits, which frees the lock."""
-    _lock_admission(session)
+    transaction_lock(session, _ADMISSION_LOCK)
     retry = {"Retry-After": str(settings.job_retry_after_s)}
     mine = session.scalar(select(func.count()).select_from(Job).where(
         Job.api_key_id == api_key_id, Job.state.in_(UNFINISHED))) or 0

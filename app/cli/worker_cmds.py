@@ -127,7 +127,10 @@ class EmbeddedWorker:
             with self._lock:
                 self._stopping.set()
                 proc = self.process
-            if proc is None or proc.returncode is not None:  # never started, or already stopped
+            if proc is None:  # never started
+                return
+            if proc.returncode is not None:  # exited and reaped (the watcher waits to restart it): what it
+                _kill_group(proc.pid)          # started may still run in its session
                 return
             if proc.poll() is None:
                 proc.terminate()
@@ -135,10 +138,7 @@ class EmbeddedWorker:
                     proc.wait(grace_s)
                 except subprocess.TimeoutExpired:
                     log.warning("embedded worker (pid %s) is still busy after %.0f s; killing it", proc.pid, grace_s)
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)  # also what it started (evaluation and search pools)
-            except ProcessLookupError:  # the group is gone already
-                pass
+            _kill_group(proc.pid)  # also what it started (evaluation and search pools)
             proc.wait()
             if self.on_stop is not None:
                 try:
@@ -150,6 +150,14 @@ class EmbeddedWorker:
         """`stop` from a thread of its own: what serve calls from its signal handler, so that the worker
         stops while uvicorn closes its connections."""
         threading.Thread(target=self.stop, name="refit-embedded-worker-stop", daemon=True).start()
+
+
+def _kill_group(pid: int) -> None:
+    """SIGKILL to the process group of the worker `pid` (it runs in a session of its own)."""
+    try:
+        os.killpg(pid, signal.SIGKILL)
+    except ProcessLookupError:  # the group is gone already
+        pass
 
 
 def register(app: typer.Typer) -> None:

@@ -303,18 +303,24 @@ def request_cancel(session: Session, job_id: int) -> bool:
     return res.rowcount == 1
 
 
-def _requeue(s: Session, job_id: int, holder: str, message: str, expired_before: dt.datetime | None = None) -> bool:
-    """Put one running job held by `holder` back in the queue; True for the one caller whose UPDATE did it."""
+def _requeue(s: Session, job_id: int, holder: str, message: str, expired_before: dt.datetime | None = None,
+             give_back_attempt: bool = False) -> bool:
+    """Put one running job held by `holder` back in the queue; True for the one caller whose UPDATE did it.
+    `give_back_attempt`: that start is not counted against `max_attempts` (in the same UPDATE, so that no
+    worker can claim the job between the two)."""
     conditions = [Job.id == job_id, Job.state == "running", Job.lease_owner == holder]
     if expired_before is not None:  # not if the holder renewed since it was seen expired
         conditions.append(Job.lease_expires_at < expired_before)
-    res = s.execute(update(Job).where(*conditions).values(
-        state="queued", lease_owner=None, lease_expires_at=None, message=message))
+    values: dict[str, Any] = {"state": "queued", "lease_owner": None, "lease_expires_at": None, "message": message}
+    if give_back_attempt:
+        values["attempts"] = case((Job.attempts > 0, Job.attempts - 1), else_=Job.attempts)
+    res = s.execute(update(Job).where(*conditions).values(**values))
     s.commit()
     return res.rowcount == 1
 
 
-def free_leases(db: Database, identities: list[str], part_jobs: set[int], why: str) -> list[int]:
+def free_leases(db: Database, identities: list[str], part_jobs: set[int], why: str,
+                give_back_attempt: bool = False) -> list[int]:
     """Re-queue the jobs leased by these (dead) workers, and the jobs whose similarity parts one of them
     was running (the missing parts are sent again by the next `advance`). Returns the ids re-queued
     here; the caller sends each one's message."""
@@ -326,12 +332,13 @@ def free_leases(db: Database, identities: list[str], part_jobs: set[int], why: s
             Job.lease_owner.in_(identities), and_(Job.lease_owner == PARTS, Job.id.in_(part_jobs))))))
         for job_id, holder in held:
             who = "a similarity part's worker" if holder == PARTS else f"worker {holder}"
-            if _requeue(s, job_id, holder, f"re-queued: {who} {why}"):
+            if _requeue(s, job_id, holder, f"re-queued: {who} {why}", give_back_attempt=give_back_attempt):
                 out.append(job_id)
     return out
 
 
-def free_process_leases(db: Database, hostname: str, pid: int, why: str = "exited") -> list[int]:
+def free_process_leases(db: Database, hostname: str, pid: int, why: str = "exited",
+                        give_back_attempt: bool = False) -> list[int]:
     """`free_leases` for the worker process `pid` on this host, which has exited (the embedded
     supervisor's call): its identity is host:pid:nonce, its presence row names its job."""
     from app.registry.models import WorkerPresence
@@ -343,7 +350,7 @@ def free_process_leases(db: Database, hostname: str, pid: int, why: str = "exite
             WorkerPresence.hostname == hostname, WorkerPresence.pid == pid)))
     owners |= {identity for identity, _ in rows}
     freed = free_leases(db, sorted(o for o in owners if o), {j for _, j in rows if j is not None},
-                        f"(pid {pid}) {why}")
+                        f"(pid {pid}) {why}", give_back_attempt)
     from app.pipeline.presence import forget
 
     for identity, _ in rows:
@@ -355,13 +362,7 @@ def hand_back_process_jobs(db: Database, hostname: str, pid: int) -> list[int]:
     """`free_process_leases` for a worker that `refit serve` stopped because it was itself stopped
     (SIGTERM, Ctrl-C): its jobs are queued again, and, as with `release`, that start is not counted
     against `max_attempts` (restarting the service is not the job's failure). Returns the ids."""
-    freed = free_process_leases(db, hostname, pid, "was stopped with the service")
-    if freed:
-        with db.session() as s:
-            s.execute(update(Job).where(Job.id.in_(freed), Job.state == "queued", Job.attempts > 0)
-                      .values(attempts=Job.attempts - 1))
-            s.commit()
-    return freed
+    return free_process_leases(db, hostname, pid, "was stopped with the service", give_back_attempt=True)
 
 
 def reap_stale(db: Database, requeue: Callable[[int], None]) -> list[int]:

@@ -85,6 +85,16 @@ def database_for(settings) -> Database:  # noqa: ANN001 - app.settings.Settings
         idle_in_transaction_s=settings.db_idle_in_transaction_timeout_s))
 
 
+def transaction_lock(session: Session, key: int) -> None:
+    """Serialise this transaction against every other that takes the same lock, until it commits or rolls
+    back: a transaction-level advisory lock `key` on PostgreSQL, the database's one write lock on SQLite
+    (which serialises every writer, whatever the key)."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": key})
+    else:
+        sqlite_write_lock(session)
+
+
 def sqlite_write_lock(session: Session) -> None:
     """On SQLite, begin the session's transaction holding the database's one write lock (a write
     statement that changes nothing), so that what it reads next cannot be overtaken by another writer

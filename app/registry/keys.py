@@ -21,10 +21,10 @@ import hmac
 import re
 import secrets
 
-from sqlalchemy import select, text, update
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app.registry.db import sqlite_write_lock
+from app.registry.db import transaction_lock
 from app.registry.models import SCOPES, ApiKey, utcnow
 
 KEY_PREFIX = "rk_"
@@ -164,10 +164,7 @@ def active_admins(session: Session, now: dt.datetime | None = None, lock: bool =
 def _lock_for_bootstrap(session: Session) -> None:
     """Serialise bootstrap-key creation across processes: the salted hash is not unique per value,
     so the table's constraint can no longer tell two replicas that they made the same key."""
-    if session.get_bind().dialect.name == "postgresql":
-        session.execute(text(f"SELECT pg_advisory_xact_lock({_BOOTSTRAP_LOCK})"))
-    else:
-        sqlite_write_lock(session)
+    transaction_lock(session, _BOOTSTRAP_LOCK)
 
 
 def ensure_bootstrap_key(session: Session, plain: str) -> ApiKey:
