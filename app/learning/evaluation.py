@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
@@ -141,13 +141,18 @@ def evaluate_concurrently(tasks: dict[str, dict], processes: int = 1,
                 reported = time.monotonic()
         return {name: out[name] for name in names}
     except BaseException:
-        # a cancel (or an error): the running evaluations are of no use now, and one of 1,000 starts takes
-        # minutes; the executor has no public way to end its processes before Python 3.14's terminate_workers
-        for process in list((getattr(pool, "_processes", None) or {}).values()):
-            process.terminate()
+        # a cancel (or an error): the running evaluations are of no use now, and one of 1,000 starts takes minutes
+        terminate_pool(pool)
         raise
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
+
+
+def terminate_pool(pool: Any) -> None:
+    """End a `ProcessPoolExecutor`'s processes now (their running tasks are lost): the executor has no public
+    way to do it before Python 3.14's `terminate_workers`."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
 
 
 #: the best-constant search when no constant scan is given (step 8's): scales of the ETCL gains tried on

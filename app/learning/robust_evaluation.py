@@ -36,7 +36,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from app.learning.evaluation import paired_difference
+from app.learning.evaluation import paired_difference, terminate_pool
 from app.learning.seeding import evaluation_seed
 
 FORMAT = "refit-robust-records/1"
@@ -356,8 +356,7 @@ def _run_pool(tasks: list[dict], processes: int, finish: Callable[[dict, dict], 
             if check is not None:
                 check()
     except BaseException:
-        for process in list((getattr(pool, "_processes", None) or {}).values()):
-            process.terminate()
+        terminate_pool(pool)
         raise
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
