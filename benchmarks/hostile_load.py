@@ -345,6 +345,7 @@ def run(server: ApiServer, keys: dict[str, str], object_id: int, args: Args) -> 
     figures = {
         "duration_s": round(wall_s, 1), "attackers": {name: t.as_dict() for name, t in load.tallies.items()},
         "health_worst_ms": round(max(health) * 1e3, 1), "health_probes": len(watch.health_s),
+        "health_within_1s": round(sum(s < HEALTH_S for s in watch.health_s) / max(len(watch.health_s), 1), 4),
         "health_failures": watch.health_failures, "api_rss_peak_mb": round(watch.api_peak_kib / 1024, 1),
         "answers_500": answers.get("500", 0),
         "answers_5xx_other": sum(v for k, v in answers.items() if k.isdigit() and 500 < int(k) < 600 and k != "503"),
